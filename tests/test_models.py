@@ -1,0 +1,131 @@
+"""Model folders: a manifest or graph that does not match is refused, naming the file."""
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+from transnet_infer.errors import ModelError
+from transnet_infer.models import ModelSet, default_model_dir, load_manifest, sha256_file
+
+
+@pytest.fixture()
+def model_copy(tmp_path) -> Path:
+    dst = tmp_path / "models"
+    shutil.copytree(default_model_dir(), dst)
+    return dst
+
+
+def _edit_manifest(folder: Path, edit) -> None:
+    path = folder / "manifest.json"
+    d = json.loads(path.read_text())
+    edit(d)
+    path.write_text(json.dumps(d))
+
+
+def test_bundled_models_load_and_match_their_manifest():
+    ms = ModelSet()
+    m = ms.manifest
+    assert ms.providers[0] == "CPUExecutionProvider"
+    for stage in (m.stage1, m.stage2):
+        assert sha256_file(ms.model_dir / stage.file) == stage.sha256
+    assert [c.name for c in m.categories] == ["bottle", "bowl", "container", "tableware", "water_cup", "wine_cup"]
+    assert all(min(c.mean_size) > 0 for c in m.categories)
+    assert m.stage1.inputs["rgb"][-2:] == (m.patch_size, m.patch_size)
+    assert m.stage2.inputs["points"][-1] == len(m.point_features) == 10
+
+
+def test_hash_mismatch_is_refused(model_copy):
+    path = model_copy / "stage2.onnx"
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(ModelError, match="stage2.onnx.*sha256"):
+        ModelSet(model_copy)
+
+
+def test_truncated_graph_with_matching_hash_is_refused(model_copy):
+    path = model_copy / "stage1.onnx"
+    path.write_bytes(path.read_bytes()[:1000])
+    _edit_manifest(model_copy, lambda d: d["stage1"].update(sha256=sha256_file(path)))
+    with pytest.raises(ModelError, match="stage1.onnx.*cannot load"):
+        ModelSet(model_copy)
+
+
+@pytest.mark.parametrize("field", ["patch_size", "categories", "depth_norm", "stage1", "provenance", "rgb_std"])
+def test_missing_field_is_named(model_copy, field):
+    _edit_manifest(model_copy, lambda d: d.pop(field))
+    with pytest.raises(ModelError, match=f"manifest.json.*'{field}' is missing"):
+        load_manifest(model_copy)
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda d: d.update(patch_size="128"), "patch_size"),
+        (lambda d: d.update(format_version=99), "format_version"),
+        (lambda d: d["depth_norm"].update(margin=float("nan")), "depth_norm.margin"),
+        (lambda d: d["categories"][0].update(symmetry="none"), "SPEC category table"),
+        (lambda d: d["categories"][2].update(mean_size=[0.1, -0.1, 0.1]), r"categories\[2\].mean_size"),
+        (lambda d: d["stage1"].update(sha256="abc"), "stage1.sha256"),
+    ],
+)
+def test_wrong_field_is_named(model_copy, edit, message):
+    _edit_manifest(model_copy, edit)
+    with pytest.raises(ModelError, match=message):
+        load_manifest(model_copy)
+
+
+def test_bad_json_is_refused(model_copy):
+    (model_copy / "manifest.json").write_text("{not json")
+    with pytest.raises(ModelError, match="manifest.json.*not valid JSON"):
+        load_manifest(model_copy)
+
+
+def test_missing_folder_is_refused(tmp_path):
+    with pytest.raises(ModelError, match="does not exist"):
+        ModelSet(tmp_path / "nowhere")
+
+
+@pytest.mark.parametrize("kind", ["dotdot", "absolute", "symlink"])
+def test_files_outside_the_folder_are_refused(model_copy, tmp_path, kind):
+    outside = tmp_path / "x.onnx"
+    shutil.copy(model_copy / "stage1.onnx", outside)
+    if kind == "dotdot":
+        name = "../x.onnx"
+    elif kind == "absolute":
+        name = str(outside)
+    else:
+        os.symlink(outside, model_copy / "link.onnx")
+        name = "link.onnx"
+    _edit_manifest(model_copy, lambda d: d["stage1"].update(file=name))
+    with pytest.raises(ModelError, match="outside the model folder|absolute path"):
+        ModelSet(model_copy)
+
+
+def test_graph_names_must_match_manifest(model_copy):
+    def rename(d):
+        d["stage2"]["inputs"]["pts"] = d["stage2"]["inputs"].pop("points")
+
+    _edit_manifest(model_copy, rename)
+    with pytest.raises(ModelError, match="stage2.onnx.*inputs"):
+        ModelSet(model_copy)
+
+
+def test_graph_shapes_must_match_manifest(model_copy):
+    _edit_manifest(model_copy, lambda d: d["stage1"]["inputs"].update(rgb=[-1, 3, 64, 64]))
+    with pytest.raises(ModelError, match="stage1.onnx.*'rgb' has shape"):
+        ModelSet(model_copy)
+
+
+def test_metadata_must_agree_with_manifest(model_copy):
+    _edit_manifest(model_copy, lambda d: d.update(num_points=d["num_points"] + 1))
+    with pytest.raises(ModelError, match="stage1.onnx.*metadata disagrees.*num_points"):
+        ModelSet(model_copy)
+
+
+def test_unknown_provider_is_refused():
+    with pytest.raises(ModelError, match="not available"):
+        ModelSet(providers=["NoSuchExecutionProvider"])

@@ -1,0 +1,360 @@
+"""The Estimator: validate -> crop -> stage 1 -> points -> stage 2 -> rotation -> results."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from . import camera, crop, normalize, points, rotation
+from .errors import InputError
+from .models import Category, Manifest, ModelSet
+from .results import FrameEstimate, InstanceEstimate, SkippedInstance
+
+# A predicted extent below this is clamped: a box must have a volume, and no object of the six
+# categories is thinner than a millimetre.
+MIN_SIZE_M = 1e-3
+DEFAULT_CHUNK = 16
+
+
+@dataclass(frozen=True)
+class _Request:
+    """One instance asked for: its key, mask, category and detection score."""
+
+    object_id: int
+    mask: np.ndarray
+    category: Category
+    score: float
+
+
+class Estimator:
+    """Category-level 6D pose and size of transparent objects from one RGB-D frame.
+
+    Parameters
+    ----------
+    models : path-like, optional
+        A model folder (``manifest.json`` + the two graphs). Default: the models shipped with
+        the package.
+    providers : sequence of str, optional
+        onnxruntime execution providers, in order of preference. Default: CPU only.
+    threads : int, optional
+        Intra-op threads per onnxruntime session. Default: onnxruntime's (one per core).
+    num_points : int, optional
+        Points sampled per instance. Default: the manifest's ``num_points``.
+    seed : int
+        Seed of the point sampling. Each call derives its generator from this seed and the
+        instance's key, so equal inputs give equal answers in any order and from any thread.
+    chunk_size : int
+        At most this many instances go through a graph in one call; bounds memory for frames
+        with many instances.
+
+    Notes
+    -----
+    Thread safety: one Estimator may be shared by any number of threads. ``estimate`` keeps no
+    state between calls and onnxruntime sessions are safe for concurrent ``run`` calls.
+    """
+
+    def __init__(
+        self,
+        models: Any = None,
+        providers: Sequence[str] | None = None,
+        threads: int | None = None,
+        num_points: int | None = None,
+        seed: int = 0,
+        chunk_size: int = DEFAULT_CHUNK,
+    ):
+        for name, value, allow_none in (("num_points", num_points, True), ("chunk_size", chunk_size, False)):
+            if (value is None and not allow_none) or (
+                value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1)
+            ):
+                raise InputError(name, f"must be a positive integer, got {value!r}")
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise InputError("seed", f"must be a non-negative integer, got {seed!r}")
+        self._models = ModelSet(models, providers=providers, threads=threads)
+        self.num_points = int(num_points) if num_points is not None else self.manifest.num_points
+        self.seed = int(seed)
+        self.chunk_size = int(chunk_size)
+
+    @property
+    def manifest(self) -> Manifest:
+        """The manifest of the loaded models."""
+        return self._models.manifest
+
+    @property
+    def providers(self) -> tuple[str, ...]:
+        """The onnxruntime providers the sessions actually use."""
+        return self._models.providers
+
+    @property
+    def model_dir(self):
+        """The folder the models were loaded from."""
+        return self._models.model_dir
+
+    def estimate(
+        self,
+        rgb: np.ndarray,
+        depth: np.ndarray,
+        K: np.ndarray,
+        masks: np.ndarray,
+        categories: Mapping[int, str | int] | Sequence[str | int],
+        *,
+        depth_unit: float | None = None,
+        scores: Mapping[int, float] | Sequence[float] | None = None,
+    ) -> FrameEstimate:
+        """Estimate pose and size of every requested instance in one frame.
+
+        Parameters
+        ----------
+        rgb : (H, W, 3) uint8 array
+            Colour image, channels in R, G, B order.
+        depth : (H, W) array
+            Raw sensor depth. Floating point: metres (times ``depth_unit`` if given). Integer
+            (e.g. uint16 PNG values): ``depth_unit`` metres per raw unit is required. 0, NaN,
+            inf and negative values are invalid.
+        K : (3, 3) array
+            Camera intrinsics.
+        masks : array
+            Either a label image (H, W) of integer instance ids, with ``categories`` a mapping
+            ``{id: category}``; label values not in the mapping are ignored. Or a stack
+            (n, H, W) of boolean masks (a single (H, W) boolean mask is a stack of one), with
+            ``categories`` a sequence of n categories; instance keys are then 0..n-1.
+        categories : mapping or sequence
+            Category of each instance, by name (``"water_cup"``) or id (5).
+        depth_unit : float, optional
+            Metres per raw depth unit (0.001 for millimetre PNGs).
+        scores : mapping or sequence, optional
+            Detection scores of the masks, copied to the results (default 1.0).
+
+        Returns
+        -------
+        FrameEstimate
+            The estimated instances in input order, the skipped ones with reasons, timings.
+
+        Raises
+        ------
+        InputError
+            Any argument that is unusable; the message names it.
+        """
+        t_start = time.perf_counter()
+        rgb = _check_rgb(rgb)
+        shape = rgb.shape[:2]
+        depth_m = _check_depth(depth, shape, depth_unit)
+        K = camera.check_intrinsics(K)
+        requests, skipped = self._requests(masks, categories, scores, shape)
+        timings: dict[str, float] = {}
+
+        m = self.manifest
+        t0 = time.perf_counter()
+        boxes, rgb_p, depth_p, mask_p = [], [], [], []
+        for r in requests:
+            box = crop.box_from_mask(r.mask, m.crop_scale, m.min_crop_px, m.patch_size)
+            a, b, c = crop.crop_instance(rgb, depth_m, r.mask, box)
+            boxes.append(box)
+            rgb_p.append(a)
+            depth_p.append(b)
+            mask_p.append(c)
+        timings["crop"] = time.perf_counter() - t0
+
+        estimates: list[InstanceEstimate] = []
+        if requests:
+            estimates, late_skips = self._run(requests, boxes, rgb_p, depth_p, mask_p, depth_m, K, timings)
+            skipped.extend(late_skips)
+        timings["total"] = time.perf_counter() - t_start
+        order = {r.object_id: i for i, r in enumerate(requests)}
+        estimates.sort(key=lambda e: order[e.object_id])
+        return FrameEstimate(tuple(estimates), tuple(skipped), timings)
+
+    def _run(self, requests, boxes, rgb_p, depth_p, mask_p, depth_m, K, timings):
+        m = self.manifest
+        dn = m.depth_norm
+        t0 = time.perf_counter()
+        frame_valid = depth_m[(depth_m >= dn.range_min) & (depth_m <= dn.range_max)]
+        fallback = float(np.median(frame_valid)) if frame_valid.size else None
+        if fallback is None:
+            raise InputError("depth", f"has no pixel inside the models' depth range [{dn.range_min}, {dn.range_max}] m")
+        d_norm, lo, hi = normalize.normalize_depth(
+            np.stack(depth_p), dn.range_min, dn.range_max, dn.margin, dn.min_span, fallback=fallback
+        )
+        feeds = {"rgb": normalize.normalize_rgb(np.stack(rgb_p), m.rgb_mean, m.rgb_std), "depth": d_norm[:, None]}
+        out1 = self._models.run("stage1", feeds, self.chunk_size)
+        depth_c = normalize.denormalize_depth(out1["depth_out"][:, 0], lo, hi)
+        normals = np.transpose(out1["normals"], (0, 2, 3, 1))
+        timings["stage1"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        keep, feats, xyzs, priors, skipped = [], [], [], [], []
+        n_cat = len(m.categories)
+        for i, r in enumerate(requests):
+            ok = mask_p[i] & (depth_c[i] > 0) & np.isfinite(depth_c[i]) & np.isfinite(normals[i]).all(axis=-1)
+            if not ok.any():
+                skipped.append(
+                    SkippedInstance(r.object_id, r.category.name, "no pixel of the mask has a positive completed depth")
+                )
+                continue
+            idx = points.sample_indices(ok, self.num_points, self.seed, r.object_id)
+            u, v = boxes[i].patch_pixel_centres()
+            f, xyz = points.point_cloud(rgb_p[i], depth_c[i], normals[i], u, v, K, idx)
+            prior = points.translation_prior(xyz)
+            keep.append(r)
+            feats.append(f)
+            xyzs.append(xyz - prior)
+            priors.append(prior)
+        timings["points"] = time.perf_counter() - t0
+        if not keep:
+            return [], skipped
+
+        t0 = time.perf_counter()
+        onehot = np.zeros((len(keep), n_cat), dtype=np.float32)
+        onehot[np.arange(len(keep)), [r.category.id - 1 for r in keep]] = 1.0
+        out2 = self._models.run(
+            "stage2", {"points": np.stack(feats), "xyz": np.stack(xyzs), "category": onehot}, self.chunk_size
+        )
+        timings["stage2"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        finite = np.all([np.isfinite(v.reshape(len(keep), -1)).all(axis=1) for v in out2.values()], axis=0)
+        axial = np.array([r.category.symmetry == "axial" for r in keep])
+        z_conf = out2["z_conf"][:, 0].astype(np.float64)
+        x_conf = out2["x_conf"][:, 0].astype(np.float64)
+        R = rotation.rotation_from_axes(
+            np.where(finite[:, None], out2["z_axis"], [0.0, 0.0, 1.0]),
+            np.where(finite[:, None], out2["x_axis"], [1.0, 0.0, 0.0]),
+            np.where(finite, z_conf, 1.0),
+            np.where(axial | ~finite, 0.0, x_conf),
+        )
+        estimates = []
+        for i, r in enumerate(keep):
+            if not finite[i]:
+                skipped.append(SkippedInstance(r.object_id, r.category.name, "the network returned non-finite values"))
+                continue
+            t = priors[i] + out2["t_res"][i].astype(np.float64)
+            size = np.maximum(np.asarray(r.category.mean_size) + out2["s_res"][i], MIN_SIZE_M)
+            estimates.append(
+                InstanceEstimate.make(r.object_id, r.category.name, R[i], t, size, r.score, z_conf[i], x_conf[i])
+            )
+        timings["rotation"] = time.perf_counter() - t0
+        return estimates, skipped
+
+    def _category(self, key: Any, argument: str) -> Category:
+        if isinstance(key, (bool, np.bool_)) or not isinstance(key, (str, int, np.integer)):
+            raise InputError(argument, f"must be a category name or id, got {key!r}")
+        try:
+            return self.manifest.category(int(key) if isinstance(key, np.integer) else key)
+        except KeyError:
+            known = ", ".join(f"{c.id}={c.name}" for c in self.manifest.categories)
+            raise InputError(argument, f"unknown category {key!r} (known: {known})") from None
+
+    def _requests(self, masks, categories, scores, shape) -> tuple[list[_Request], list[SkippedInstance]]:
+        if not isinstance(masks, np.ndarray):
+            try:
+                masks = np.asarray(masks)
+            except (ValueError, TypeError) as e:
+                raise InputError("masks", f"cannot be read as an array ({e})") from None
+        if masks.ndim == 2 and masks.dtype == bool:
+            masks = masks[None]
+        if masks.ndim == 2:
+            return self._from_label(masks, categories, scores, shape)
+        if masks.ndim == 3:
+            return self._from_stack(masks, categories, scores, shape)
+        raise InputError("masks", f"must be a label image (H, W) or a mask stack (n, H, W), got shape {masks.shape}")
+
+    def _from_label(self, label, categories, scores, shape):
+        if label.shape != shape:
+            raise InputError("masks", f"label image has shape {label.shape}, the image is {shape}")
+        if not np.issubdtype(label.dtype, np.integer):
+            raise InputError("masks", f"label image must hold integer ids, got dtype {label.dtype}")
+        if not isinstance(categories, Mapping):
+            raise InputError("categories", "with a label image, categories must map instance id -> category")
+        if scores is not None and not isinstance(scores, Mapping):
+            raise InputError("scores", "with a label image, scores must map instance id -> score")
+        requests, skipped = [], []
+        for key, cat in categories.items():
+            if isinstance(key, (bool, np.bool_)) or not isinstance(key, (int, np.integer)) or key <= 0:
+                raise InputError("categories", f"instance ids must be positive integers, got {key!r}")
+            category = self._category(cat, f"categories[{key}]")
+            mask = label == key
+            if not mask.any():
+                skipped.append(SkippedInstance(int(key), category.name, "empty mask: the id is not in the label image"))
+                continue
+            requests.append(_Request(int(key), mask, category, _score(scores, key, f"scores[{key}]")))
+        return requests, skipped
+
+    def _from_stack(self, stack, categories, scores, shape):
+        if stack.shape[1:] != shape:
+            raise InputError("masks", f"mask stack has shape {stack.shape}, the image is {shape}")
+        if stack.dtype != bool and not np.issubdtype(stack.dtype, np.integer):
+            raise InputError("masks", f"masks must be boolean (or 0/1 integers), got dtype {stack.dtype}")
+        if isinstance(categories, (Mapping, str)) or not isinstance(categories, Sequence | np.ndarray):
+            raise InputError("categories", "with a mask stack, categories must be a sequence, one per mask")
+        if len(categories) != stack.shape[0]:
+            raise InputError("categories", f"has {len(categories)} entries for {stack.shape[0]} masks")
+        if scores is not None and (isinstance(scores, Mapping) or len(scores) != stack.shape[0]):
+            raise InputError("scores", f"must be a sequence of {stack.shape[0]} scores")
+        requests, skipped = [], []
+        for i, cat in enumerate(categories):
+            category = self._category(cat, f"categories[{i}]")
+            mask = stack[i].astype(bool)
+            if not mask.any():
+                skipped.append(SkippedInstance(i, category.name, "empty mask"))
+                continue
+            requests.append(_Request(i, mask, category, _score(scores, i, f"scores[{i}]")))
+        return requests, skipped
+
+
+def _score(scores, key, argument: str) -> float:
+    if scores is None:
+        return 1.0
+    try:
+        s = scores[key]
+    except (KeyError, IndexError):
+        raise InputError(argument, "is missing") from None
+    if (
+        isinstance(s, (bool, np.bool_))
+        or not isinstance(s, (int, float, np.integer, np.floating))
+        or not np.isfinite(s)
+    ):
+        raise InputError(argument, f"must be a finite number, got {s!r}")
+    return float(s)
+
+
+def _check_rgb(rgb: Any) -> np.ndarray:
+    if not isinstance(rgb, np.ndarray):
+        raise InputError("rgb", f"must be a numpy array, got {type(rgb).__name__}")
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[0] < 1 or rgb.shape[1] < 1:
+        raise InputError("rgb", f"must have shape (H, W, 3), got {rgb.shape}")
+    if rgb.dtype != np.uint8:
+        raise InputError("rgb", f"must be uint8 (0..255, R, G, B order), got dtype {rgb.dtype}")
+    return np.ascontiguousarray(rgb)
+
+
+def _check_depth(depth: Any, shape: tuple[int, int], depth_unit: float | None) -> np.ndarray:
+    """Depth in metres, float32, 0 wherever the input is invalid."""
+    if not isinstance(depth, np.ndarray):
+        raise InputError("depth", f"must be a numpy array, got {type(depth).__name__}")
+    if depth.shape != shape:
+        raise InputError("depth", f"has shape {depth.shape}, the colour image is {shape}")
+    if depth_unit is not None and (
+        isinstance(depth_unit, bool)
+        or not isinstance(depth_unit, (int, float, np.number))
+        or not np.isfinite(depth_unit)
+        or depth_unit <= 0
+    ):
+        raise InputError("depth_unit", f"must be a positive number of metres per unit, got {depth_unit!r}")
+    if np.issubdtype(depth.dtype, np.floating):
+        d = depth.astype(np.float64) * (1.0 if depth_unit is None else float(depth_unit))
+    elif np.issubdtype(depth.dtype, np.integer) and depth.dtype != np.bool_:
+        if depth_unit is None:
+            raise InputError(
+                "depth_unit", f"is required for integer depth (dtype {depth.dtype}); e.g. 0.001 for millimetres"
+            )
+        d = depth.astype(np.float64) * float(depth_unit)
+    else:
+        raise InputError("depth", f"must be a float (metres) or integer (raw units) array, got dtype {depth.dtype}")
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(d) & (d > 0)
+    if not valid.any():
+        raise InputError("depth", "has no valid pixel (all zero, NaN, inf or negative)")
+    return np.where(valid, d, 0.0).astype(np.float32)

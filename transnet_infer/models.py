@@ -1,0 +1,388 @@
+"""Model folders: the manifest, hash and graph checks, and the one place that builds sessions.
+
+A model folder holds ``manifest.json`` and the two graphs it names (docs/ARCHITECTURE.md). The
+manifest is the single source of every constant that describes a model (patch size, point
+count, normalisation, categories, mean sizes); nothing here or elsewhere in the runtime repeats
+them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .categories import BY_ID, SYMMETRIES
+from .errors import ModelError
+
+MANIFEST_NAME = "manifest.json"
+FORMAT_VERSION = 1
+METADATA_MANIFEST_KEY = "transnet_infer.manifest"
+METADATA_STAGE_KEY = "transnet_infer.stage"
+STAGES = ("stage1", "stage2")
+
+
+@dataclass(frozen=True)
+class Category:
+    """A category as the models know it: SPEC's row plus the size prior measured on training meshes."""
+
+    id: int
+    name: str
+    symmetry: str
+    mean_size: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class DepthNorm:
+    """Constants of the per-patch depth normalisation (docs/ARCHITECTURE.md)."""
+
+    range_min: float
+    range_max: float
+    margin: float
+    min_span: float
+
+
+@dataclass(frozen=True)
+class GraphSpec:
+    """One graph of a model folder: its file, hash and the names and shapes of its tensors.
+
+    A shape entry of -1 is a dynamic axis.
+    """
+
+    file: str
+    sha256: str
+    inputs: Mapping[str, tuple[int, ...]]
+    outputs: Mapping[str, tuple[int, ...]]
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """The parsed, validated ``manifest.json`` of a model folder."""
+
+    format_version: int
+    patch_size: int
+    num_points: int
+    crop_scale: float
+    min_crop_px: int
+    rgb_mean: tuple[float, float, float]
+    rgb_std: tuple[float, float, float]
+    depth_norm: DepthNorm
+    point_features: tuple[str, ...]
+    categories: tuple[Category, ...]
+    stage1: GraphSpec
+    stage2: GraphSpec
+    provenance: Mapping[str, Any]
+    raw: Mapping[str, Any]
+
+    def facts(self) -> dict[str, Any]:
+        """The manifest without its file entries: what each graph's metadata_props must repeat."""
+        return {k: v for k, v in self.raw.items() if k not in STAGES}
+
+    def category(self, key: int | str) -> Category:
+        """Look a category up by id or name; KeyError if the models do not know it."""
+        for c in self.categories:
+            if key == c.id or key == c.name:
+                return c
+        raise KeyError(key)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], source: object) -> Manifest:
+        """Validate a manifest dictionary; every problem is a ModelError naming ``source``."""
+        if not isinstance(d, Mapping):
+            raise ModelError(source, "manifest is not a JSON object")
+        get = _Getter(d, source)
+        version = get.int_("format_version")
+        if version != FORMAT_VERSION:
+            raise ModelError(source, f"format_version {version} is not supported (expected {FORMAT_VERSION})")
+        patch = get.int_("patch_size", minimum=8)
+        dn = get.mapping("depth_norm")
+        dget = _Getter(dn, source, prefix="depth_norm.")
+        depth_norm = DepthNorm(
+            range_min=dget.float_("range_min", minimum=0.0),
+            range_max=dget.float_("range_max", minimum=0.0),
+            margin=dget.float_("margin", minimum=0.0),
+            min_span=dget.float_("min_span", minimum=1e-6),
+        )
+        if depth_norm.range_max <= depth_norm.range_min:
+            raise ModelError(source, "depth_norm.range_max must exceed depth_norm.range_min")
+        categories = tuple(_parse_category(c, source, i) for i, c in enumerate(get.list_("categories")))
+        if not categories:
+            raise ModelError(source, "categories is empty")
+        ids = [c.id for c in categories]
+        if sorted(ids) != list(range(1, len(ids) + 1)):
+            raise ModelError(source, f"category ids must be 1..{len(ids)}, got {ids}")
+        features = tuple(get.list_("point_features"))
+        if not all(isinstance(f, str) for f in features) or not features:
+            raise ModelError(source, "point_features must be a non-empty list of names")
+        stages = {s: _parse_graph(get.mapping(s), source, s) for s in STAGES}
+        return cls(
+            format_version=version,
+            patch_size=patch,
+            num_points=get.int_("num_points", minimum=1),
+            crop_scale=get.float_("crop_scale", minimum=1.0),
+            min_crop_px=get.int_("min_crop_px", minimum=1),
+            rgb_mean=get.vector("rgb_mean", 3),
+            rgb_std=get.vector("rgb_std", 3, positive=True),
+            depth_norm=depth_norm,
+            point_features=features,
+            categories=tuple(sorted(categories, key=lambda c: c.id)),
+            stage1=stages["stage1"],
+            stage2=stages["stage2"],
+            provenance=dict(get.mapping("provenance")),
+            raw=json.loads(json.dumps(d)),
+        )
+
+
+class _Getter:
+    """Typed access to manifest fields with errors that name the field."""
+
+    def __init__(self, d: Mapping[str, Any], source: object, prefix: str = ""):
+        self.d, self.source, self.prefix = d, source, prefix
+
+    def _get(self, key: str) -> Any:
+        if key not in self.d:
+            raise ModelError(self.source, f"manifest field '{self.prefix}{key}' is missing")
+        return self.d[key]
+
+    def _bad(self, key: str, what: str) -> ModelError:
+        return ModelError(self.source, f"manifest field '{self.prefix}{key}' must be {what}, got {self.d[key]!r}")
+
+    def int_(self, key: str, minimum: int | None = None) -> int:
+        v = self._get(key)
+        if isinstance(v, bool) or not isinstance(v, int) or (minimum is not None and v < minimum):
+            raise self._bad(key, "an integer" + (f" >= {minimum}" if minimum is not None else ""))
+        return v
+
+    def float_(self, key: str, minimum: float | None = None) -> float:
+        v = self._get(key)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+            raise self._bad(key, "a finite number")
+        if minimum is not None and v < minimum:
+            raise self._bad(key, f"a number >= {minimum}")
+        return float(v)
+
+    def vector(self, key: str, n: int, positive: bool = False) -> tuple[float, ...]:
+        v = self._get(key)
+        ok = (
+            isinstance(v, list)
+            and len(v) == n
+            and all(isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in v)
+        )
+        if not ok or (positive and min(v) <= 0):
+            raise self._bad(key, f"a list of {n} finite{' positive' if positive else ''} numbers")
+        return tuple(float(x) for x in v)
+
+    def list_(self, key: str) -> list:
+        v = self._get(key)
+        if not isinstance(v, list):
+            raise self._bad(key, "a list")
+        return v
+
+    def mapping(self, key: str) -> Mapping[str, Any]:
+        v = self._get(key)
+        if not isinstance(v, Mapping):
+            raise self._bad(key, "an object")
+        return v
+
+
+def _parse_category(c: Any, source: object, i: int) -> Category:
+    if not isinstance(c, Mapping):
+        raise ModelError(source, f"categories[{i}] must be an object")
+    get = _Getter(c, source, prefix=f"categories[{i}].")
+    cid = get.int_("id", minimum=1)
+    name = get._get("name")
+    symmetry = get._get("symmetry")
+    if symmetry not in SYMMETRIES:
+        raise get._bad("symmetry", f"one of {SYMMETRIES}")
+    spec = BY_ID.get(cid)
+    # The category table is SPEC's contract: a model that renames or re-symmetrises a category is
+    # trained for a different task and would be silently wrong here.
+    if spec is None or spec.name != name or spec.symmetry != symmetry:
+        raise ModelError(
+            source, f"categories[{i}] = ({cid}, {name!r}, {symmetry!r}) disagrees with the SPEC category table"
+        )
+    return Category(cid, name, symmetry, get.vector("mean_size", 3, positive=True))
+
+
+def _parse_graph(g: Mapping[str, Any], source: object, stage: str) -> GraphSpec:
+    get = _Getter(g, source, prefix=f"{stage}.")
+    file = get._get("file")
+    sha = get._get("sha256")
+    if not isinstance(file, str) or not file:
+        raise get._bad("file", "a file name")
+    if not isinstance(sha, str) or len(sha) != 64 or any(ch not in "0123456789abcdef" for ch in sha):
+        raise get._bad("sha256", "64 lowercase hex digits")
+
+    def shapes(key: str) -> dict[str, tuple[int, ...]]:
+        m = get.mapping(key)
+        out = {}
+        for name, shape in m.items():
+            if not isinstance(shape, list) or not all(isinstance(x, int) and x >= -1 for x in shape):
+                raise ModelError(source, f"manifest field '{stage}.{key}.{name}' must be a list of ints (-1 = dynamic)")
+            out[name] = tuple(shape)
+        if not out:
+            raise ModelError(source, f"manifest field '{stage}.{key}' is empty")
+        return out
+
+    return GraphSpec(file=file, sha256=sha, inputs=shapes("inputs"), outputs=shapes("outputs"))
+
+
+def default_model_dir() -> Path:
+    """The models shipped with the package (installed as ``transnet_infer.bundled_models``).
+
+    Falls back to the repository's ``models/`` folder when running from a checkout that was
+    not installed.
+    """
+    import importlib.util
+
+    spec = importlib.util.find_spec("transnet_infer.bundled_models")
+    if spec is not None and spec.submodule_search_locations:
+        for loc in spec.submodule_search_locations:
+            if (Path(loc) / MANIFEST_NAME).is_file():
+                return Path(loc)
+    checkout = Path(__file__).resolve().parent.parent / "models"
+    if (checkout / MANIFEST_NAME).is_file():
+        return checkout
+    raise ModelError(checkout, "no bundled models found (the package was installed without its models/ folder)")
+
+
+def sha256_bytes(data: bytes) -> str:
+    """Hex sha256 of a byte string."""
+    return hashlib.sha256(data).hexdigest()
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """Hex sha256 of a file's contents."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def resolve_inside(model_dir: Path, name: str) -> Path:
+    """Path of ``name`` inside ``model_dir``, refusing anything that resolves outside it.
+
+    Absolute names, ``..`` components and symlinks that leave the folder are all refused: a
+    manifest must never make the runtime open a file elsewhere.
+    """
+    if os.path.isabs(name) or Path(name).drive:
+        raise ModelError(
+            model_dir / MANIFEST_NAME, f"file {name!r} is an absolute path; it must lie in the model folder"
+        )
+    root = model_dir.resolve()
+    path = (model_dir / name).resolve()
+    if path.parent != root:
+        raise ModelError(model_dir / name, "resolves outside the model folder; refused")
+    return path
+
+
+def load_manifest(model_dir: str | os.PathLike) -> Manifest:
+    """Read and validate ``manifest.json`` of a model folder."""
+    model_dir = Path(model_dir)
+    path = model_dir / MANIFEST_NAME
+    if not model_dir.is_dir():
+        raise ModelError(model_dir, "model folder does not exist")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ModelError(path, f"cannot read manifest: {e.strerror or e}") from e
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ModelError(path, f"manifest is not valid JSON ({e})") from e
+    return Manifest.from_dict(d, path)
+
+
+def _check_tensors(path: Path, kind: str, actual: Sequence, expected: Mapping[str, tuple[int, ...]]) -> None:
+    names = [a.name for a in actual]
+    if sorted(names) != sorted(expected):
+        raise ModelError(path, f"graph {kind} {sorted(names)} do not match the manifest's {sorted(expected)}")
+    for a in actual:
+        want = expected[a.name]
+        got = [d if isinstance(d, int) and d >= 0 else -1 for d in a.shape]
+        if len(got) != len(want) or any(w != -1 and w != g for w, g in zip(want, got, strict=True)):
+            raise ModelError(path, f"graph {kind[:-1]} '{a.name}' has shape {a.shape}, the manifest says {list(want)}")
+        if a.type != "tensor(float)":
+            raise ModelError(path, f"graph {kind[:-1]} '{a.name}' is {a.type}, expected tensor(float)")
+
+
+class ModelSet:
+    """The two onnxruntime sessions of a model folder, checked against its manifest.
+
+    Sessions are built once and are safe to call from several threads at once (onnxruntime's
+    ``InferenceSession.run`` is thread-safe); this object holds no other mutable state.
+    """
+
+    def __init__(
+        self,
+        model_dir: str | os.PathLike | None = None,
+        providers: Sequence[str] | None = None,
+        threads: int | None = None,
+    ):
+        import onnxruntime as ort
+
+        self.model_dir = Path(model_dir) if model_dir is not None else default_model_dir()
+        self.manifest = load_manifest(self.model_dir)
+        available = ort.get_available_providers()
+        requested = list(providers) if providers else ["CPUExecutionProvider"]
+        unknown = [p for p in requested if p not in available]
+        if unknown:
+            raise ModelError(self.model_dir, f"providers {unknown} are not available here (available: {available})")
+        if threads is not None and (not isinstance(threads, int) or isinstance(threads, bool) or threads < 1):
+            raise ModelError(self.model_dir, f"threads must be a positive integer, got {threads!r}")
+        opts = ort.SessionOptions()
+        if threads is not None:
+            opts.intra_op_num_threads = threads
+        opts.inter_op_num_threads = 1
+        self._sessions = {}
+        for stage in STAGES:
+            spec: GraphSpec = getattr(self.manifest, stage)
+            path = resolve_inside(self.model_dir, spec.file)
+            try:
+                data = path.read_bytes()
+            except OSError as e:
+                raise ModelError(path, f"cannot read graph: {e.strerror or e}") from e
+            # Hash the very bytes handed to onnxruntime, so nothing can change between check and load.
+            digest = sha256_bytes(data)
+            if digest != spec.sha256:
+                raise ModelError(path, f"sha256 {digest} does not match the manifest's {spec.sha256}")
+            try:
+                sess = ort.InferenceSession(data, sess_options=opts, providers=requested)
+            except Exception as e:  # onnxruntime raises its own exception types for unparsable graphs
+                raise ModelError(path, f"onnxruntime cannot load the graph: {e}") from e
+            _check_tensors(path, "inputs", sess.get_inputs(), spec.inputs)
+            _check_tensors(path, "outputs", sess.get_outputs(), spec.outputs)
+            meta = sess.get_modelmeta().custom_metadata_map
+            if meta.get(METADATA_STAGE_KEY) != stage:
+                raise ModelError(
+                    path, f"metadata '{METADATA_STAGE_KEY}' is {meta.get(METADATA_STAGE_KEY)!r}, expected {stage!r}"
+                )
+            try:
+                facts = json.loads(meta.get(METADATA_MANIFEST_KEY, ""))
+            except json.JSONDecodeError as e:
+                raise ModelError(path, f"metadata '{METADATA_MANIFEST_KEY}' is missing or not JSON") from e
+            if facts != self.manifest.facts():
+                diff = sorted(
+                    k for k in set(facts) | set(self.manifest.facts()) if facts.get(k) != self.manifest.facts().get(k)
+                )
+                raise ModelError(path, f"metadata disagrees with the manifest on {diff}")
+            self._sessions[stage] = sess
+        self.providers = tuple(self._sessions["stage1"].get_providers())
+
+    def run(self, stage: str, feeds: Mapping[str, np.ndarray], chunk: int) -> dict[str, np.ndarray]:
+        """Run one stage on a batch, in chunks of at most ``chunk`` instances along axis 0."""
+        sess = self._sessions[stage]
+        names = [o.name for o in sess.get_outputs()]
+        n = next(iter(feeds.values())).shape[0]
+        parts = []
+        for s in range(0, n, chunk):
+            part = {k: np.ascontiguousarray(v[s : s + chunk], dtype=np.float32) for k, v in feeds.items()}
+            parts.append(sess.run(names, part))
+        return {name: np.concatenate([p[i] for p in parts], axis=0) for i, name in enumerate(names)}

@@ -1,0 +1,155 @@
+"""Frozen result records of an estimate, and their JSON form (SPEC section 4)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+# Signs of the 8 box corners in the object frame, x varying slowest: corner k has signs
+# ((k >> 2) & 1, (k >> 1) & 1, k & 1) mapped 0 -> -, 1 -> +.
+CORNER_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
+
+
+def box_corners(R: np.ndarray, t: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """Corners of the oriented box of a pose and size, in the camera frame.
+
+    Parameters
+    ----------
+    R : (3, 3) array
+        Object-to-camera rotation.
+    t : (3,) array
+        Box centre in the camera frame, metres.
+    size : (3,) array
+        Full extents (sx, sy, sz), metres.
+
+    Returns
+    -------
+    (8, 3) array
+        Corner k is ``R @ (CORNER_SIGNS[k] * size / 2) + t``.
+    """
+    return (CORNER_SIGNS * (np.asarray(size, dtype=np.float64) / 2)) @ np.asarray(R).T + np.asarray(t)
+
+
+def _frozen(a: Any, shape: tuple[int, ...]) -> np.ndarray:
+    arr = np.array(a, dtype=np.float64)
+    if arr.shape != shape:
+        raise ValueError(f"expected shape {shape}, got {arr.shape}")
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True)
+class InstanceEstimate:
+    """The pose and size of one instance.
+
+    Attributes
+    ----------
+    object_id : int
+        The instance's label value in the input label image, or its index in a mask stack.
+    category : str
+        Category name (SPEC section 2).
+    R : (3, 3) ndarray
+        Object-to-camera rotation; columns are the object's x, y, z axes in camera coordinates.
+    t : (3,) ndarray
+        Box centre in the camera frame, metres.
+    size : (3,) ndarray
+        Full box extents, metres.
+    score : float
+        The detection score given with the mask (1.0 when none was given).
+    z_confidence, x_confidence : float
+        The network's confidences in its z and x axes, in (0, 1). Axial categories ignore x.
+    corners : (8, 3) ndarray
+        Box corners in the camera frame (order of ``CORNER_SIGNS``).
+    """
+
+    object_id: int
+    category: str
+    R: np.ndarray
+    t: np.ndarray
+    size: np.ndarray
+    score: float
+    z_confidence: float
+    x_confidence: float
+    corners: np.ndarray = field(repr=False)
+
+    @classmethod
+    def make(
+        cls,
+        object_id: int,
+        category: str,
+        R: np.ndarray,
+        t: np.ndarray,
+        size: np.ndarray,
+        score: float,
+        z_confidence: float,
+        x_confidence: float,
+    ) -> InstanceEstimate:
+        """Build a record with read-only arrays and its corners computed."""
+        R, t, size = _frozen(R, (3, 3)), _frozen(t, (3,)), _frozen(size, (3,))
+        return cls(
+            int(object_id),
+            str(category),
+            R,
+            t,
+            size,
+            float(score),
+            float(z_confidence),
+            float(x_confidence),
+            _frozen(box_corners(R, t, size), (8, 3)),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """The SPEC section 4 object entry, plus the axis confidences."""
+        return {
+            "object_id": self.object_id,
+            "category": self.category,
+            "R": self.R.tolist(),
+            "t": self.t.tolist(),
+            "size": self.size.tolist(),
+            "score": self.score,
+            "z_confidence": self.z_confidence,
+            "x_confidence": self.x_confidence,
+        }
+
+
+@dataclass(frozen=True)
+class SkippedInstance:
+    """An instance that was asked for but could not be estimated, and why."""
+
+    object_id: int
+    category: str | None
+    reason: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"object_id": self.object_id, "category": self.category, "reason": self.reason}
+
+
+@dataclass(frozen=True)
+class FrameEstimate:
+    """Everything one ``Estimator.estimate`` call returns.
+
+    Attributes
+    ----------
+    instances : tuple of InstanceEstimate
+        Estimated instances, in the order they were given.
+    skipped : tuple of SkippedInstance
+        Instances that could not be estimated, with reasons.
+    timings : mapping of str to float
+        Seconds spent in each part of the call (crop, stage1, points, stage2, rotation, total).
+    """
+
+    instances: tuple[InstanceEstimate, ...]
+    skipped: tuple[SkippedInstance, ...]
+    timings: Mapping[str, float] = field(default_factory=dict, compare=False)
+
+    def to_dict(self, frame: str | None = None) -> dict[str, Any]:
+        """One line of ``predictions.jsonl`` (SPEC section 4)."""
+        d: dict[str, Any] = {}
+        if frame is not None:
+            d["frame"] = frame
+        d["objects"] = [i.to_dict() for i in self.instances]
+        d["skipped"] = [s.to_dict() for s in self.skipped]
+        return d
