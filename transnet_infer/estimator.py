@@ -171,7 +171,7 @@ class Estimator:
         m = self.manifest
         dn = m.depth_norm
         t0 = time.perf_counter()
-        frame_valid = depth_m[(depth_m >= dn.range_min) & (depth_m <= dn.range_max)]
+        frame_valid = depth_m[normalize.valid_depth(depth_m, dn.range_min, dn.range_max)]
         fallback = float(np.median(frame_valid)) if frame_valid.size else None
         if fallback is None:
             raise InputError("depth", f"has no pixel inside the models' depth range [{dn.range_min}, {dn.range_max}] m")
@@ -222,7 +222,8 @@ class Estimator:
         R = rotation.rotation_from_axes(
             np.where(finite[:, None], out2["z_axis"], [0.0, 0.0, 1.0]),
             np.where(finite[:, None], out2["x_axis"], [1.0, 0.0, 0.0]),
-            np.where(finite, z_conf, 1.0),
+            # z_conf > 0 keeps z exact whenever c_x = 0, even if a sigmoid rounds to 0.
+            np.where(finite & ~axial, z_conf, 1.0),
             np.where(axial | ~finite, 0.0, x_conf),
         )
         estimates = []
