@@ -1,0 +1,236 @@
+"""ONNX export: parity with torch, manifest and metadata, atomic writes, CLI; net properties."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+
+from export.nets import (
+    STAGE1_INPUTS,
+    STAGE1_OUTPUTS,
+    STAGE2_INPUTS,
+    STAGE2_OUTPUTS,
+    DepthNet,
+    NormalNet,
+    PointformerNet,
+    Stage1Net,
+    safe_normalize,
+)
+from export.to_onnx import export_models, main, save_checkpoint
+from transnet_infer.categories import CATEGORIES
+from transnet_infer.errors import InputError
+
+P, N = 32, 48
+# Outputs are O(1) (unit vectors, normalised depths): 1e-4 relative, plus 1e-5 absolute for
+# components near zero, where a relative bound means nothing in float32.
+RTOL, ATOL = 1e-4, 1e-5
+MEAN_SIZES = {c.name: [0.05 + 0.01 * c.id, 0.06, 0.1 + 0.02 * c.id] for c in CATEGORIES}
+NAMES = {"stage1": (STAGE1_INPUTS, STAGE1_OUTPUTS), "stage2": (STAGE2_INPUTS, STAGE2_OUTPUTS)}
+PROVENANCE = {"trained": False, "data_seed": None, "data": "none (test)", "command": "pytest"}
+
+
+def _narrow_nets(seed: int = 0) -> tuple[Stage1Net, PointformerNet]:
+    torch.manual_seed(seed)
+    stage1 = Stage1Net(DepthNet(4, levels=2, dense_layers=2), NormalNet(4, levels=2))
+    stage2 = PointformerNet(dim=16, blocks=2, heads=2, ffn_mult=2, global_dim=24, decoder_dim=16)
+    # Non-trivial BatchNorm statistics, so that folding them into the graph is exercised.
+    gen = torch.Generator().manual_seed(seed)
+    for m in stage1.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.copy_(0.1 * torch.randn(m.num_features, generator=gen))
+            m.running_var.copy_(0.5 + torch.rand(m.num_features, generator=gen))
+            m.weight.data.copy_(1.0 + 0.2 * torch.randn(m.num_features, generator=gen))
+    return stage1.eval(), stage2.eval()
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    out = tmp_path_factory.mktemp("export") / "models"
+    stage1, stage2 = _narrow_nets()
+    manifest = export_models(out, stage1, stage2, patch_size=P, num_points=N, mean_sizes=MEAN_SIZES,
+                             provenance=PROVENANCE)
+    return out, json.loads(manifest.read_text()), stage1, stage2
+
+
+def _stage1_inputs(b: int, seed: int) -> tuple[torch.Tensor, ...]:
+    gen = torch.Generator().manual_seed(seed)
+    depth = torch.rand(b, 1, P, P, generator=gen)
+    depth[torch.rand(b, 1, P, P, generator=gen) < 0.3] = 0.0  # holes
+    return torch.randn(b, 3, P, P, generator=gen), depth
+
+
+def _stage2_inputs(b: int, n: int, seed: int) -> tuple[torch.Tensor, ...]:
+    gen = torch.Generator().manual_seed(seed)
+    ids = torch.randint(0, len(CATEGORIES), (b,), generator=gen)
+    return torch.rand(b, n, 10, generator=gen), 0.05 * torch.randn(b, n, 3, generator=gen), torch.eye(6)[ids]
+
+
+def _session(path) -> ort.InferenceSession:
+    return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+
+
+def _compare(path, module, inputs):
+    in_names, out_names = NAMES[path.stem]
+    session = _session(path)
+    got = session.run(list(out_names), {k: v.numpy() for k, v in zip(in_names, inputs, strict=True)})
+    with torch.no_grad():
+        want = module(*inputs)
+    for name, g, w in zip(out_names, got, want, strict=True):
+        assert g.shape == tuple(w.shape), name
+        np.testing.assert_allclose(g, w.numpy(), rtol=RTOL, atol=ATOL, err_msg=name)
+
+
+@pytest.mark.parametrize("batch", [1, 5])
+def test_stage1_parity(exported, batch):
+    out, _, stage1, _ = exported
+    _compare(out / "stage1.onnx", stage1, _stage1_inputs(batch, seed=batch))
+
+
+@pytest.mark.parametrize(("batch", "n"), [(1, N), (5, N), (5, 13), (2, 200)])
+def test_stage2_parity(exported, batch, n):
+    out, _, _, stage2 = exported
+    _compare(out / "stage2.onnx", stage2, _stage2_inputs(batch, n, seed=n + batch))
+
+
+def test_manifest_hashes_shapes_and_metadata(exported):
+    out, manifest, _, _ = exported
+    assert sorted(p.name for p in out.iterdir()) == ["manifest.json", "stage1.onnx", "stage2.onnx"]
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]  # temp dir removed
+    assert manifest["patch_size"] == P and manifest["num_points"] == N and manifest["format_version"] == 1
+    assert [(c["id"], c["name"], c["symmetry"]) for c in manifest["categories"]] == [
+        (c.id, c.name, c.symmetry) for c in CATEGORIES
+    ]
+    assert manifest["categories"][2]["mean_size"] == MEAN_SIZES["container"]
+    assert manifest["provenance"]["torch_version"] == torch.__version__.split("+")[0]
+    facts = {k: v for k, v in manifest.items() if k not in ("stage1", "stage2")}
+    for stage, names in NAMES.items():
+        entry = manifest[stage]
+        path = out / entry["file"]
+        assert hashlib.sha256(path.read_bytes()).hexdigest() == entry["sha256"]
+        model = onnx.load(str(path))
+        assert max(o.version for o in model.opset_import if o.domain in ("", "ai.onnx")) >= 17
+        props = {p.key: p.value for p in model.metadata_props}
+        assert props["transnet_infer.stage"] == stage
+        assert json.loads(props["transnet_infer.manifest"]) == facts
+        assert tuple(entry["inputs"]) == names[0] and tuple(entry["outputs"]) == names[1]
+        assert [i.name for i in model.graph.input] == list(names[0])
+    assert manifest["stage1"]["inputs"]["rgb"] == [-1, 3, P, P]
+    assert manifest["stage2"]["inputs"]["points"] == [-1, -1, 10]
+    assert manifest["stage2"]["outputs"]["z_conf"] == [-1, 1]
+
+
+class _Broken(torch.nn.Module):
+    def forward(self, points, xyz, category):
+        raise RuntimeError("broken on purpose")
+
+
+def test_failed_export_leaves_the_folder_as_it_was(exported, tmp_path):
+    out = tmp_path / "models"
+    out.mkdir()
+    (out / "manifest.json").write_text("old")
+    stage1, _ = _narrow_nets()
+    with pytest.raises(Exception, match="broken on purpose"):
+        export_models(out, stage1, _Broken(), patch_size=P, num_points=N, mean_sizes=MEAN_SIZES,
+                      provenance=PROVENANCE)
+    assert [p.name for p in out.iterdir()] == ["manifest.json"]
+    assert (out / "manifest.json").read_text() == "old"
+    assert [p.name for p in tmp_path.iterdir()] == ["models"]
+
+
+@pytest.mark.parametrize(("change", "match"), [
+    ({"mean_sizes": {k: v for k, v in MEAN_SIZES.items() if k != "bowl"}}, r"no mean size .*\['bowl'\]"),
+    ({"mean_sizes": {**MEAN_SIZES, "wine_cup": [0.1, -0.1, 0.2]}}, "wine_cup"),
+    ({"mean_sizes": {**MEAN_SIZES, "beaker": [0.1, 0.1, 0.1]}}, "unknown categories"),
+    ({"patch_size": 30}, "patch_size"),
+    ({"provenance": {"trained": False}}, "provenance"),
+    ({"depth_norm": {"range_min": 1.0, "range_max": 0.5, "margin": 0.1, "min_span": 0.2}}, "range_min"),
+])
+def test_bad_arguments_are_refused_before_writing(tmp_path, change, match):
+    stage1, stage2 = _narrow_nets()
+    kwargs = {"patch_size": P, "num_points": N, "mean_sizes": MEAN_SIZES, "provenance": PROVENANCE, **change}
+    with pytest.raises(InputError, match=match):
+        export_models(tmp_path / "models", stage1, stage2, **kwargs)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_exports_checkpoints_and_records_provenance(tmp_path):
+    stage1, stage2 = _narrow_nets(seed=3)
+    train = {"data_seed": 7, "data": "synthetic v1", "command": "python -m export.train"}
+    save_checkpoint(tmp_path / "s1.pt", stage1, "stage1", train)
+    save_checkpoint(tmp_path / "s2.pt", stage2, "stage2", train)
+    (tmp_path / "sizes.json").write_text(json.dumps(MEAN_SIZES))
+    argv = ["--out", str(tmp_path / "models"), "--patch-size", str(P), "--num-points", "64",
+            "--checkpoint-stage1", str(tmp_path / "s1.pt"), "--checkpoint-stage2", str(tmp_path / "s2.pt"),
+            "--mean-sizes", str(tmp_path / "sizes.json")]
+    assert main(argv) == 0
+    manifest = json.loads((tmp_path / "models" / "manifest.json").read_text())
+    prov = manifest["provenance"]
+    assert prov["trained"] is True and prov["data_seed"] == 7 and "synthetic v1" in prov["data"]
+    assert prov["command"] == "python -m export.to_onnx " + " ".join(argv)
+    assert manifest["num_points"] == 64
+    # The graph carries the checkpoint's weights, not fresh ones.
+    _compare(tmp_path / "models" / "stage2.onnx", stage2, _stage2_inputs(3, 64, seed=1))
+
+
+def test_cli_refuses_incomplete_mean_sizes(tmp_path, capsys):
+    (tmp_path / "sizes.json").write_text(json.dumps({"bottle": [0.1, 0.1, 0.2]}))
+    assert main(["--out", str(tmp_path / "models"), "--mean-sizes", str(tmp_path / "sizes.json")]) == 1
+    assert "no mean size for categories" in capsys.readouterr().err
+    assert not (tmp_path / "models").exists()
+
+
+# ---- properties of the nets themselves -----------------------------------------------------
+
+
+def test_safe_normalize_is_unit_and_zero_safe():
+    x = torch.tensor([[3.0, 4.0, 0.0], [0.0, 0.0, 0.0], [1e-3, 0.0, 0.0]], requires_grad=True)
+    y = safe_normalize(x, dim=1)
+    y.sum().backward()
+    want = [[0.6, 0.8, 0.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]
+    np.testing.assert_allclose(y.detach().numpy(), want, atol=1e-6)
+    assert torch.isfinite(x.grad).all()
+
+
+def test_stage1_outputs_unit_normals():
+    stage1, _ = _narrow_nets()
+    with torch.no_grad():
+        depth, normals = stage1(*_stage1_inputs(3, seed=0))
+    assert depth.shape == (3, 1, P, P) and normals.shape == (3, 3, P, P)
+    np.testing.assert_allclose(normals.norm(dim=1).numpy(), 1.0, atol=1e-5)
+
+
+def test_depth_net_uses_the_depth_input():
+    stage1, _ = _narrow_nets()
+    rgb, depth = _stage1_inputs(1, seed=0)
+    with torch.no_grad():
+        a = stage1.depth_net(rgb, depth)
+        b = stage1.depth_net(rgb, depth * 0.5)
+    assert (a - b).abs().max() > 1e-4
+
+
+def test_stage2_is_invariant_to_point_order():
+    _, stage2 = _narrow_nets()
+    points, xyz, cat = _stage2_inputs(2, 40, seed=0)
+    perm = torch.randperm(40, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        a = stage2(points, xyz, cat)
+        b = stage2(points[:, perm], xyz[:, perm], cat)
+    for name, x, y in zip(STAGE2_OUTPUTS, a, b, strict=True):
+        np.testing.assert_allclose(x.numpy(), y.numpy(), rtol=1e-5, atol=1e-6, err_msg=name)
+    np.testing.assert_allclose(a[1].norm(dim=1).numpy(), 1.0, atol=1e-5)
+    assert ((a[2] > 0) & (a[2] < 1)).all()
+
+
+def test_stage2_sees_the_category():
+    _, stage2 = _narrow_nets()
+    points, xyz, _ = _stage2_inputs(1, 40, seed=0)
+    with torch.no_grad():
+        a = stage2(points, xyz, torch.eye(6)[[0]])
+        b = stage2(points, xyz, torch.eye(6)[[3]])
+    assert (a[5] - b[5]).abs().max() > 1e-5
