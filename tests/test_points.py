@@ -198,3 +198,22 @@ def test_empty_batch():
         np.zeros((0, 4, 4, 3), np.uint8), z, np.zeros((0, 4, 4, 3)), z, z, z, np.eye(3), 10, 0, []
     )
     assert pc.features.shape == (0, 10, 10) and pc.xyz.shape == (0, 10, 3) and pc.t0.shape == (0, 3)
+
+
+def test_normals_facing_away_are_flipped_toward_the_camera():
+    P = 8
+    K = np.array([[50.0, 0, 4], [0, 50.0, 4], [0, 0, 1]])
+    v, u = np.mgrid[:P, :P].astype(np.float64)
+    rgb = np.zeros((P, P, 3), np.uint8)
+    depth = np.ones((P, P))
+    rng = np.random.default_rng(5)
+    n = rng.normal(size=(P, P, 3))
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    idx = np.arange(P * P)
+    feats, _ = point_cloud(rgb, depth, n, u, v, K, idx)
+    rays = np.stack([(u - 4) / 50, (v - 4) / 50, np.ones_like(u)], -1).reshape(-1, 3)
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    flat = n.reshape(-1, 3)
+    expected = np.where(((flat * rays).sum(1) > 0)[:, None], -flat, flat)
+    assert np.allclose(feats[:, 4:7], expected, atol=1e-6)
+    assert np.all((feats[:, 4:7] * rays).sum(1) <= 1e-6)

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from . import camera, crop, normalize, points, rotation
-from .errors import InputError
+from .errors import InputError, ModelError
 from .models import Category, Manifest, ModelSet
 from .results import FrameEstimate, InstanceEstimate, SkippedInstance
 
@@ -74,6 +74,12 @@ class Estimator:
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise InputError("seed", f"must be a non-negative integer, got {seed!r}")
         self._models = ModelSet(models, providers=providers, threads=threads)
+        if self.manifest.point_features != points.POINT_FEATURES:
+            raise ModelError(
+                self.model_dir,
+                f"point_features {list(self.manifest.point_features)} differ from the features this runtime builds "
+                f"{list(points.POINT_FEATURES)}",
+            )
         self.num_points = int(num_points) if num_points is not None else self.manifest.num_points
         self.seed = int(seed)
         self.chunk_size = int(chunk_size)

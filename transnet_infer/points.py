@@ -82,12 +82,17 @@ def _gather(rgb, depth, normals, u, v, K, flat):
     d = depth[flat]
     uu = u[flat]
     vv = v[flat]
+    rays = pixel_rays(K, uu, vv)
+    n = normals[flat].astype(np.float64)
+    # SPEC 1 orients normals toward the camera (n . ray <= 0); the normal network only learns
+    # that, so a normal it returns facing away is flipped rather than passed on.
+    n = np.where((n * rays).sum(axis=-1, keepdims=True) > 0, -n, n)
     features = np.concatenate(
         [
             rgb[flat].astype(np.float32) / np.float32(255.0),
             d[..., None].astype(np.float32),
-            normals[flat].astype(np.float32),
-            pixel_rays(K, uu, vv).astype(np.float32),
+            n.astype(np.float32),
+            rays.astype(np.float32),
         ],
         axis=-1,
     )
@@ -122,7 +127,8 @@ def point_cloud(rgb_patch, depth_patch, normals, u, v, K, idx) -> tuple[np.ndarr
     depth_patch : array_like, (P, P)
         Completed depth, metres.
     normals : array_like, (P, P, 3)
-        Unit normals, camera frame (channels last).
+        Unit normals, camera frame (channels last). A normal facing away from the camera
+        (n . ray > 0) is flipped in the features.
     u, v : array_like, (P, P)
         Image coordinates of the patch pixel centres (``CropBox.patch_pixel_centres``).
     K : array_like, (3, 3)
