@@ -1,4 +1,5 @@
-"""Dataset readers. The ClearPose layout (SPEC 3) serves real ClearPose and generated data.
+"""Dataset readers. The ClearPose layout (SPEC 3) serves real ClearPose and generated data; the
+generic folder layout (docs/CLI.md) serves captures without pose annotations.
 
 Importing this package does not import scipy; reading a .mat file does (the ``data`` extra).
 """
@@ -14,10 +15,14 @@ from .clearpose import (
     mesh_path,
     read_objects_csv,
 )
+from .folder import FolderDataset, FolderFrame, FolderFrameRef
 from .meshes import load_obj_vertices, mesh_box
 
 __all__ = [
     "ClearPoseDataset",
+    "FolderDataset",
+    "FolderFrame",
+    "FolderFrameRef",
     "Frame",
     "FrameRef",
     "Instance",

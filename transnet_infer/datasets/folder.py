@@ -150,7 +150,8 @@ def parse_instances(value: Any, path: Path) -> tuple[dict[int, str], list[tuple[
         no category.
     """
     if not isinstance(value, dict):
-        raise DatasetError(path, f'expected an object {{"<id>": "<category>"}}, got {type(value).__name__}', "instances")
+        problem = f'expected an object {{"<id>": "<category>"}}, got {type(value).__name__}'
+        raise DatasetError(path, problem, "instances")
     categories: dict[int, str] = {}
     skipped: list[tuple[int, str, str]] = []
     for key, given in value.items():

@@ -1,0 +1,136 @@
+"""The ``transnet-infer`` command: predict, eval, info, check (docs/CLI.md).
+
+Only argparse runs before a command is chosen: ``--help`` and ``--version`` answer without
+importing numpy, opencv or onnxruntime. Each command's module is imported when it runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from .. import __version__
+
+EXIT_USAGE = 2
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
+def _providers(text: str) -> tuple[str, ...]:
+    names = tuple(p.strip() for p in text.split(",") if p.strip())
+    if not names:
+        raise argparse.ArgumentTypeError("expected a comma-separated list of onnxruntime providers")
+    return names
+
+
+def _model_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--models", type=Path, metavar="DIR",
+                        help="model folder (manifest.json + graphs); default: the models shipped with the package")
+    parser.add_argument("--providers", type=_providers, metavar="LIST",
+                        help="onnxruntime execution providers in order of preference, comma-separated "
+                             "(default: CPUExecutionProvider)")
+
+
+def _estimator_options(parser: argparse.ArgumentParser) -> None:
+    _model_options(parser)
+    parser.add_argument("--threads", type=_positive_int, metavar="N",
+                        help="onnxruntime intra-op threads per process (default: all cores, shared out "
+                             "among --workers)")
+    parser.add_argument("--num-points", type=_positive_int, metavar="N",
+                        help="points sampled per instance (default: the manifest's num_points)")
+    parser.add_argument("--seed", type=_non_negative_int, default=0, help="seed of the point sampling (default 0)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of every command."""
+    parser = argparse.ArgumentParser(
+        prog="transnet-infer",
+        description="Category-level 6D pose and size of transparent objects from RGB-D frames (TransNet).",
+        epilog="Exit status: 0 success, 1 some frame or check failed, 2 usage or setup error, 130 interrupted.",
+    )
+    parser.add_argument("--version", action="version", version=f"transnet-infer {__version__}")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    p = commands.add_parser("predict", help="estimate every frame of a dataset or folder into predictions.jsonl",
+                            description="Estimate every frame of INPUT; write OUT/predictions.jsonl (one line per "
+                                        "frame, input order). Re-running resumes: finished frames are kept.")
+    p.add_argument("input", type=Path, metavar="INPUT",
+                   help="ClearPose-layout root, set or scene, or a generic folder (docs/CLI.md)")
+    p.add_argument("-o", "--out", type=Path, required=True, metavar="OUT", help="output folder")
+    p.add_argument("--vis", action="store_true", help="also draw boxes and axes: OUT/vis/<frame key>.png")
+    p.add_argument("--bop", action="store_true", help="also write OUT/predictions_bop.csv (BOP results format)")
+    p.add_argument("--overwrite", action="store_true", help="start afresh instead of resuming")
+    p.add_argument("--fail-fast", action="store_true", help="stop at the first frame that fails")
+    p.add_argument("--workers", type=_positive_int, default=1, metavar="W",
+                   help="processes over frames, each with its own Estimator (default 1)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar even on a terminal")
+    _estimator_options(p)
+
+    p = commands.add_parser("eval", help="score predictions against a dataset's ground truth (SPEC section 5)",
+                            description="Score OUT/predictions.jsonl against the ground truth of INPUT "
+                                        "(ClearPose layout). A ground-truth instance without a prediction fails.")
+    p.add_argument("input", type=Path, metavar="INPUT", help="ClearPose-layout root, set or scene")
+    p.add_argument("--pred", type=Path, required=True, metavar="FILE", help="predictions.jsonl")
+    p.add_argument("--json", metavar="PATH", help="also write the full report as JSON to PATH ('-': stdout, "
+                                                  "and the tables go to stderr)")
+    p.add_argument("--plots", type=Path, metavar="DIR",
+                   help="write accuracy-vs-threshold curves as PNG into DIR (needs matplotlib: the 'plots' extra)")
+
+    p = commands.add_parser("info", help="versions, model files and hashes, manifest, providers",
+                            description="Print versions, the model folder with file hashes, the manifest "
+                                        "(summarised) and onnxruntime providers (available and active).")
+    _model_options(p)
+    p.add_argument("--json", action="store_true", help="print the same as one JSON object")
+
+    p = commands.add_parser("check", help="run the bundled example scene and verify the answers",
+                            description="Run the example scene shipped in examples/ and verify that every frame "
+                                        "is estimated, finite, with proper rotations, and near the ground truth.")
+    _estimator_options(p)
+    p.add_argument("--example", type=Path, metavar="DIR",
+                   help="a ClearPose-layout dataset to check instead of the bundled example")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``transnet-infer``; returns the exit status."""
+    args = build_parser().parse_args(sys.argv[1:] if argv is None else list(argv))
+    if args.command == "predict":
+        from .predict import PredictOptions, run_predict
+
+        return run_predict(PredictOptions(
+            input=args.input, out=args.out, vis=args.vis, bop=args.bop, overwrite=args.overwrite,
+            fail_fast=args.fail_fast, models=args.models, providers=args.providers, threads=args.threads,
+            num_points=args.num_points, seed=args.seed, workers=args.workers,
+            progress=sys.stdout.isatty() and not args.no_progress,
+        ))
+    if args.command == "eval":
+        from .evaluate import run_eval
+
+        return run_eval(args.input, args.pred, json_to=args.json, plots=args.plots)
+    if args.command == "info":
+        from .info import run_info
+
+        return run_info(args.models, args.providers, as_json=args.json)
+    from .check import run_check
+
+    return run_check(args)

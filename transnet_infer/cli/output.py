@@ -1,0 +1,241 @@
+"""Crash-safe output of ``predict``: atomic files, the append-only predictions file, resume, BOP CSV.
+
+Guarantees (docs/CLI.md): every file other than predictions.jsonl is written to a temporary
+file in the same folder, fsynced and renamed over its target, so it is either absent, the old
+version or the complete new one. predictions.jsonl is appended one complete line at a time with
+a flush and fsync after each; a process killed mid-write can leave at most one partial last
+line, which :meth:`PredictionsFile.open` detects and drops.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from ..errors import DatasetError, InputError
+
+PREDICTIONS = "predictions.jsonl"
+BOP_CSV = "predictions_bop.csv"
+BOP_SCENE_IDS = "bop_scene_ids.json"
+BOP_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
+
+
+def _fsync_dir(folder: Path) -> None:
+    """Make a rename inside ``folder`` durable (a no-op where directories cannot be opened)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a fsynced temporary file renamed over it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+
+
+def atomic_write_png(path: Path, rgb) -> None:
+    """Encode an (H, W, 3) uint8 RGB image as PNG and write it atomically."""
+    import cv2
+
+    ok, buffer = cv2.imencode(".png", rgb[:, :, ::-1])
+    if not ok:
+        raise DatasetError(path, "PNG encoding failed")
+    atomic_write_bytes(path, buffer.tobytes())
+
+
+def dumps_line(record: Mapping[str, Any]) -> str:
+    """One JSON line (no NaN: JSON has none; a NaN reaching here is a bug)."""
+    return json.dumps(record, allow_nan=False, separators=(", ", ": ")) + "\n"
+
+
+def read_lines(path: Path) -> tuple[list[dict[str, Any]], int]:
+    """The complete, valid JSON lines of a predictions file and the byte length they span.
+
+    A last line without its newline, or one that is not a JSON object with a ``frame``, is the
+    trace of an interrupted write: reading stops there. A bad line before the end is not
+    something this program writes, so it is an error.
+    """
+    data = path.read_bytes()
+    records: list[dict[str, Any]] = []
+    pos = 0
+    while pos < len(data):
+        end = data.find(b"\n", pos)
+        if end < 0:
+            break
+        try:
+            record = json.loads(data[pos:end])
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            record = None
+        if not isinstance(record, dict) or not isinstance(record.get("frame"), str):
+            if data.find(b"\n", end + 1) >= 0:
+                raise DatasetError(path, "is not a predictions file of this program (use --overwrite)",
+                                   f"line {len(records) + 1}")
+            break
+        records.append(record)
+        pos = end + 1
+    return records, pos
+
+
+class PredictionsFile:
+    """The append-only ``predictions.jsonl`` of a run, with resume.
+
+    Use :meth:`open`; then :meth:`append` each finished frame (in input order) and
+    :meth:`finish` at the end, which restores input order when a resume re-ran frames that lay
+    between finished ones.
+    """
+
+    def __init__(self, path: Path, order: Mapping[str, int], kept: dict[str, dict[str, Any]]):
+        self.path = path
+        self._order = order
+        self._records = kept
+        self._file = open(path, "a", encoding="utf-8")  # noqa: SIM115 (closed by finish)
+
+    @classmethod
+    def open(
+        cls, out_dir: Path, keys: Sequence[str], *, overwrite: bool, is_done=lambda record: "error" not in record
+    ) -> PredictionsFile:
+        """Open (or start) the predictions file of ``out_dir`` for frames ``keys``, in this order.
+
+        Parameters
+        ----------
+        out_dir : Path
+            The output folder (created if needed).
+        keys : sequence of str
+            Frame keys of the input, in input order.
+        overwrite : bool
+            Start from an empty file.
+        is_done : callable
+            Whether an existing line counts as finished; lines that do not (failed frames by
+            default) are dropped and their frames run again.
+
+        Raises
+        ------
+        InputError
+            The file holds frames that are not in the input (another input's predictions).
+        """
+        out_dir.mkdir(parents=True, exist_ok=True)
+        path = out_dir / PREDICTIONS
+        order = {key: i for i, key in enumerate(keys)}
+        kept: dict[str, dict[str, Any]] = {}
+        if path.exists() and not overwrite:
+            records, _ = read_lines(path)
+            foreign = [r["frame"] for r in records if r["frame"] not in order]
+            if foreign:
+                raise InputError(
+                    "-o", f"{path} holds predictions of frames not in this input (first: {foreign[0]!r}); "
+                    "give another output folder or --overwrite"
+                )
+            kept = {r["frame"]: r for r in records if is_done(r)}
+        # Start from exactly the kept lines, in input order: drops a partial last line and failed frames.
+        atomic_write_bytes(path, "".join(dumps_line(r) for r in sorted(kept.values(), key=lambda r: order[r["frame"]]))
+                           .encode("utf-8"))
+        return cls(path, order, kept)
+
+    @property
+    def done(self) -> frozenset[str]:
+        """Keys of the frames whose lines the file holds."""
+        return frozenset(self._records)
+
+    def append(self, record: Mapping[str, Any]) -> None:
+        """Append one frame's line durably (flush + fsync)."""
+        key = record["frame"]
+        if key not in self._order:
+            raise InputError("record", f"frame {key!r} is not in the input")
+        self._file.write(dumps_line(record))
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._records[key] = dict(record)
+
+    def records(self) -> list[dict[str, Any]]:
+        """Every line, in input order."""
+        return sorted(self._records.values(), key=lambda r: self._order[r["frame"]])
+
+    def finish(self) -> list[dict[str, Any]]:
+        """Close the file, rewriting it in input order if appends left it out of order; its lines."""
+        self._file.close()
+        ordered = self.records()
+        on_disk, _ = read_lines(self.path)
+        if [r["frame"] for r in on_disk] != [r["frame"] for r in ordered]:
+            atomic_write_bytes(self.path, "".join(dumps_line(r) for r in ordered).encode("utf-8"))
+        return ordered
+
+
+# ---------------------------------------------------------------- BOP results CSV
+
+
+def bop_scene_ids(scene_keys: Iterable[str]) -> dict[str, int]:
+    """BOP ``scene_id`` of each scene key (``"<set>/<scene>"``), given in input order.
+
+    When every scene folder name is all digits and no two scenes share one, the id is that
+    number (BOP's own layout, ``000048`` -> 48). Otherwise scenes are numbered 1, 2, ... in
+    input order (ClearPose's ``set1/scene1`` and ``set2/scene1`` would collide on their digits).
+    """
+    keys = list(dict.fromkeys(scene_keys))
+    names = [key.rsplit("/", 1)[-1] for key in keys]
+    if names and all(n.isdigit() for n in names) and len({int(n) for n in names}) == len(names):
+        return {key: int(name) for key, name in zip(keys, names, strict=True)}
+    return {key: i + 1 for i, key in enumerate(keys)}
+
+
+def bop_image_ids(frame_ids: Sequence[str]) -> dict[str, int]:
+    """BOP ``im_id`` of the frames of one scene (given in input order).
+
+    All-digit frame ids that are distinct as numbers give their number (``000012`` -> 12);
+    otherwise frames are numbered 0, 1, ... in input order.
+    """
+    if all(f.isdigit() for f in frame_ids) and len({int(f) for f in frame_ids}) == len(frame_ids):
+        return {f: int(f) for f in frame_ids}
+    return {f: i for i, f in enumerate(frame_ids)}
+
+
+def _number(x: float) -> str:
+    return format(float(x), ".9g")
+
+
+def bop_csv(records: Sequence[Mapping[str, Any]]) -> tuple[str, dict[str, int]]:
+    """The BOP results CSV of prediction lines, and the scene id mapping used.
+
+    Rows: ``scene_id,im_id,obj_id,score,R,t,time`` with R row-major (9 numbers) and t in
+    millimetres (3 numbers), space-separated; time is the frame's estimation time in seconds
+    (``timings.total``), or -1 when the line has none. Failed frames give no rows.
+    """
+    scenes: dict[str, list[str]] = {}
+    for r in records:
+        scene, frame_id = r["frame"].rsplit("/", 1) if "/" in r["frame"] else ("", r["frame"])
+        scenes.setdefault(scene, []).append(frame_id)
+    scene_ids = bop_scene_ids(scenes)
+    image_ids = {scene: bop_image_ids(frames) for scene, frames in scenes.items()}
+    rows = [BOP_HEADER]
+    for r in records:
+        scene, frame_id = r["frame"].rsplit("/", 1) if "/" in r["frame"] else ("", r["frame"])
+        time_s = r.get("timings", {}).get("total", -1)
+        for obj in r.get("objects", ()):
+            R = " ".join(_number(x) for row in obj["R"] for x in row)
+            t = " ".join(_number(1000.0 * x) for x in obj["t"])
+            rows.append(
+                f"{scene_ids[scene]},{image_ids[scene][frame_id]},{obj['object_id']},{_number(obj['score'])},"
+                f"{R},{t},{_number(time_s)}"
+            )
+    return "\n".join(rows) + "\n", scene_ids
