@@ -1,0 +1,79 @@
+"""``python -m export.train {data,stage1,stage2,export,eval,all} --run-dir DIR [settings]``.
+
+Settings given once are stored in ``DIR/config.json`` and reused by later invocations; give one
+again only to change it (a training already begun refuses changed settings). Exit status: 0 when
+the step finished, 75 when it stopped early (time budget, signal, --max-steps) with its state
+saved: rerun the same command to continue; 1 on an error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from dataclasses import fields
+
+from export.train.loop import Budget
+from export.train.recipe import DEFAULT_RUN_DIR, STEPS, RecipeConfig, open_run, run_step
+from export.train.stage2 import FEATURE_SETS
+from transnet_infer.errors import TransNetError
+
+EXIT_STOPPED = 75  # EX_TEMPFAIL: try again later
+
+_HELP = {
+    "data_root": "existing ClearPose-layout root (default: generate into RUN/data with export.synth)",
+    "train_sets": "comma-separated set folders of the training split (default: the root's splits.json)",
+    "test_sets": "comma-separated set folders of the test split (default: the root's splits.json)",
+    "scenes": "generated training scenes", "test_scenes": "generated test scenes",
+    "frames": "views per generated scene", "workers": "export.synth processes",
+    "augment": "augmentations on (1) or off (0)", "depth_dropout": "probability of extra raw-depth holes",
+    "stage2_views": "augmented crops per training instance precomputed for stage 2",
+    "features": f"stage-2 point features: {', '.join(FEATURE_SETS)}",
+    "stage2_net": 'PointformerNet arguments as JSON, e.g. \'{"dim": 64}\'',
+}
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m export.train", description=__doc__.split("\n")[0],
+                                epilog="Defaults of every setting: docs/TRAINING.md.")
+    p.add_argument("step", choices=STEPS)
+    p.add_argument("--run-dir", default=str(DEFAULT_RUN_DIR), help=f"run folder (default {DEFAULT_RUN_DIR})")
+    p.add_argument("--max-minutes", type=float, default=None, help="stop cleanly (state saved) within this time")
+    p.add_argument("--max-steps", type=int, default=None, help="stop a training after this many steps (smoke tests)")
+    defaults = RecipeConfig()
+    for f in fields(RecipeConfig):
+        flag = "--" + f.name.replace("_", "-")
+        default = getattr(defaults, f.name)
+        help_text = f"{_HELP.get(f.name, f.name.replace('_', ' '))} (default {default!r})"
+        if f.name in ("train_sets", "test_sets"):
+            p.add_argument(flag, type=lambda s: tuple(x for x in s.split(",") if x), default=None, help=help_text)
+        elif f.name == "stage2_net":
+            p.add_argument(flag, type=json.loads, default=None, help=help_text)
+        elif f.name == "features":
+            p.add_argument(flag, choices=tuple(FEATURE_SETS), default=None, help=help_text)
+        elif f.name == "augment":
+            p.add_argument(flag, type=lambda s: bool(int(s)), default=None, help=help_text)
+        elif f.name in ("data_root", "depth_width", "normals_width"):
+            p.add_argument(flag, type=str if f.name == "data_root" else int, default=None, help=help_text)
+        else:
+            p.add_argument(flag, type=type(default), default=None, help=help_text)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = _parser().parse_args(argv)
+    overrides = {f.name: getattr(args, f.name) for f in fields(RecipeConfig) if getattr(args, f.name) is not None}
+    command = shlex.join(["python", "-m", "export.train", *argv])
+    try:
+        run = open_run(args.run_dir, overrides, command)
+        finished = run_step(args.step, run, Budget(args.max_minutes), args.max_steps)
+    except TransNetError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    return 0 if finished else EXIT_STOPPED
+
+
+if __name__ == "__main__":
+    sys.exit(main())

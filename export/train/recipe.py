@@ -1,0 +1,381 @@
+"""The one-command recipe: data -> stage 1 (depth, normals) -> stage 2 -> export -> eval.
+
+Every step reads and writes only inside the run folder (plus the dataset root), is resumable,
+and stops cleanly when its ``Budget`` runs out; ``run_step("all", ...)`` chains them under one
+budget. Layout of a run folder (docs/TRAINING.md)::
+
+    config.json              settings of the run (later invocations reuse them)
+    data/                    generated dataset (unless --data-root)
+    cache/train/             instance windows of the training split
+    depth/ normals/          state.pt, log.jsonl, net.pt, done.json
+    stage1.pt                both stage-1 nets, frozen (export.to_onnx checkpoint)
+    stage2_inputs/           precomputed stage-1 outputs of the training patches
+    stage2[_<features>]/     state.pt, log.jsonl, stage2.pt, done.json
+    models[_<features>]/     stage1.onnx, stage2.onnx, manifest.json
+    eval[_<features>]/       predictions.jsonl, metrics.json
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from export.to_onnx import export_models, load_checkpoint
+from export.train import stage1 as s1
+from export.train import stage2 as s2
+from export.train.augment import AugmentConfig
+from export.train.data import (
+    CacheSettings,
+    NormConstants,
+    PatchDataset,
+    PatchGeometry,
+    build_instance_cache,
+    load_index,
+    load_windows,
+    resolve_split,
+    split_refs,
+)
+from export.train.loop import Budget, StopFlag, atomic_write_bytes, atomic_write_json, read_json
+from transnet_infer.categories import CATEGORIES
+from transnet_infer.datasets import ClearPoseDataset, category_mean_sizes
+from transnet_infer.errors import DatasetError, InputError
+
+STEPS = ("data", "stage1", "stage2", "export", "eval", "all")
+CONFIG_FILE = "config.json"
+DEFAULT_RUN_DIR = Path("~/.cache/transnet-infer/run")
+
+
+@dataclass(frozen=True)
+class RecipeConfig:
+    """Every setting of a run, with the default recipe's values (docs/TRAINING.md)."""
+
+    # data
+    data_root: str | None = None
+    train_sets: tuple[str, ...] | None = None
+    test_sets: tuple[str, ...] | None = None
+    scenes: int = 150
+    test_scenes: int = 30
+    frames: int = 4
+    width: int = 320
+    height: int = 240
+    spp: int = 24
+    workers: int = 2
+    synth_seed: int = 0
+    # crops (manifest constants) and the instance cache
+    patch_size: int = 128
+    crop_scale: float = 1.2
+    min_crop_px: int = 16
+    context: float = 2.0
+    min_mask_px: int = 16
+    # training
+    seed: int = 0
+    threads: int = 2
+    augment: bool = True
+    depth_dropout: float = 0.0
+    checkpoint_every: int = 200
+    depth_epochs: int = 8
+    depth_batch: int = 8
+    depth_lr: float = 1e-3
+    normals_epochs: int = 8
+    normals_batch: int = 8
+    normals_lr: float = 1e-3
+    stage2_views: int = 2
+    stage2_epochs: int = 6
+    stage2_batch: int = 16
+    stage2_lr: float = 3e-4
+    num_points: int = 512
+    features: str = "full"
+    # nets (None: the nets' default widths)
+    depth_width: int | None = None
+    normals_width: int | None = None
+    stage2_net: Mapping[str, int] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return json.loads(json.dumps(asdict(self)))
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> RecipeConfig:
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise InputError("config", f"unknown settings {unknown}")
+        d = dict(d)
+        for key in ("train_sets", "test_sets"):
+            if d.get(key) is not None:
+                d[key] = tuple(d[key])
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class Run:
+    """A run folder and its settings."""
+
+    dir: Path
+    config: RecipeConfig
+    command: str
+
+    @property
+    def data_root(self) -> Path:
+        return Path(self.config.data_root).expanduser() if self.config.data_root else self.dir / "data"
+
+    def variant(self, name: str) -> Path:
+        """``<name>`` for the full feature set, ``<name>_<features>`` for a variant."""
+        f = self.config.features
+        return self.dir / (name if f == "full" else f"{name}_{f}")
+
+
+def open_run(run_dir: str | os.PathLike, overrides: Mapping[str, Any], command: str) -> Run:
+    """Settings: the defaults, then the run's ``config.json``, then ``overrides``; saved back."""
+    run_dir = Path(run_dir).expanduser()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    path = run_dir / CONFIG_FILE
+    stored = read_json(path) if path.exists() else {}
+    config = RecipeConfig.from_dict({**RecipeConfig().to_dict(), **stored, **overrides})
+    atomic_write_json(path, config.to_dict())
+    return Run(run_dir, config, command)
+
+
+# ---------------------------------------------------------------- pieces shared by steps
+
+
+def _geometry(c: RecipeConfig) -> PatchGeometry:
+    return PatchGeometry(c.patch_size, c.crop_scale, c.min_crop_px)
+
+
+def _augment(c: RecipeConfig) -> AugmentConfig:
+    base = AugmentConfig() if c.augment else AugmentConfig.off()
+    return replace(base, depth_dropout=c.depth_dropout)
+
+
+def _cache_settings(c: RecipeConfig) -> CacheSettings:
+    n = NormConstants()
+    return CacheSettings(c.crop_scale, c.min_crop_px, c.context, n.range_min, n.range_max, c.min_mask_px)
+
+
+def _data_description(run: Run) -> str:
+    c = run.config
+    if c.data_root:
+        return f"dataset {c.data_root}, training sets {list(resolve_split(run.data_root, 'train', c.train_sets).sets)}"
+    return (f"export.synth seed {c.synth_seed}: {c.scenes} train / {c.test_scenes} test scenes x {c.frames} frames, "
+            f"{c.width}x{c.height}, {c.spp} spp")
+
+
+def _data_fingerprint(run: Run) -> dict[str, Any]:
+    index = load_index(run.dir / "cache" / "train")
+    return {"root": index.root, "sets": list(index.split.sets), "instances": index.instances,
+            "cache": index.settings.to_dict()}
+
+
+def training_mean_sizes(run: Run) -> dict[str, list[float]]:
+    """Category mean sizes over the meshes of the training instances only (the size prior)."""
+    index = load_index(run.dir / "cache" / "train")
+    sizes = category_mean_sizes(run.data_root, object_ids=index.object_ids)
+    missing = [c.name for c in CATEGORIES if c.name not in sizes]
+    if missing:
+        raise DatasetError(run.dir / "cache" / "train", f"no training instance of categories {missing}: "
+                                                        "the models need a size prior for every category")
+    return {k: [float(x) for x in v] for k, v in sizes.items()}
+
+
+def _provenance(run: Run) -> dict[str, Any]:
+    c = run.config
+    return {"data_seed": c.synth_seed if not c.data_root else None, "data": _data_description(run),
+            "command": run.command, "train_seed": c.seed}
+
+
+def _log(message: str) -> None:
+    print(f"[export.train {time.strftime('%H:%M:%S')}] {message}", flush=True)
+
+
+# ---------------------------------------------------------------- steps
+
+
+def synth_command(root: Path, split: str, scenes: int, c: RecipeConfig) -> list[str]:
+    """The ``export.synth`` command that renders (or completes) scenes 0..scenes-1 of a split."""
+    return [sys.executable, "-m", "export.synth", "--out", str(root), "--split", split, "--scenes", str(scenes),
+            "--frames", str(c.frames), "--seed", str(c.synth_seed), "--width", str(c.width), "--height",
+            str(c.height), "--spp", str(c.spp), "--workers", str(c.workers), "--no-progress"]
+
+
+def synth(root: Path, split: str, scenes: int, c: RecipeConfig) -> None:
+    """Run ``export.synth`` in a child process (a renderer crash cannot take the run down)."""
+    cmd = synth_command(root, split, scenes, c)
+    status = subprocess.run(cmd).returncode
+    if status:
+        raise DatasetError(root, f"export.synth exited with status {status}: {shlex.join(cmd)}")
+
+
+def step_data(run: Run, budget: Budget, stop: StopFlag) -> bool:
+    """Generate the sets (unless --data-root) and build the training instance cache."""
+    c = run.config
+    if not c.data_root:
+        chunk = 2 * c.workers
+        for split, total in (("train", c.scenes), ("test", c.test_scenes)):
+            done = 0
+            while done < total:
+                n = min(total, done + chunk)
+                t0 = time.perf_counter()
+                synth(run.data_root, split, n, c)
+                _log(f"data: {split} scenes 0..{n - 1} present ({time.perf_counter() - t0:.0f} s)")
+                done = n
+                if done < total and (stop.requested or not budget.allows(time.perf_counter() - t0)):
+                    _log("data: out of time; rerun to continue rendering")
+                    return False
+    index = build_instance_cache(run.data_root, resolve_split(run.data_root, "train", c.train_sets),
+                                 run.dir / "cache" / "train", _cache_settings(c), budget)
+    if index is None:
+        _log("data: out of time while caching; rerun to continue")
+        return False
+    _log(f"data: {index.instances} training instances in {len(index.frames)} frames")
+    return True
+
+
+def _stage1_settings(c: RecipeConfig, net: str) -> s1.Stage1Settings:
+    prefix = "depth" if net == "depth" else "normals"
+    return replace(s1.DEFAULTS[net], epochs=getattr(c, f"{prefix}_epochs"), batch_size=getattr(c, f"{prefix}_batch"),
+                   lr=getattr(c, f"{prefix}_lr"), width=getattr(c, f"{prefix}_width"), seed=c.seed,
+                   checkpoint_every=c.checkpoint_every)
+
+
+def step_stage1(run: Run, budget: Budget, stop: StopFlag, max_steps: int | None = None) -> bool:
+    """Train the depth net, then the normal net, then freeze both into ``stage1.pt``."""
+    c = run.config
+    windows = load_windows(run.dir / "cache" / "train")
+    dataset = PatchDataset(windows, _geometry(c), _augment(c), c.seed)
+    fingerprint = _data_fingerprint(run)
+    for net in s1.NETS:
+        settings = _stage1_settings(c, net)
+        outcome = s1.train_stage1(run.dir / net, dataset, settings, NormConstants(), budget, fingerprint,
+                                  max_steps=max_steps, stop=stop)
+        _log(f"stage1 {net}: step {outcome.step}/{outcome.total_steps} ({outcome.steps_run} this call, "
+             f"{outcome.seconds:.0f} s)")
+        if not outcome.finished:
+            return False
+    if not (run.dir / "stage1.pt").exists():
+        nets = [s1.load_net(run.dir / net / s1.NET_FILE, net) for net in s1.NETS]
+        s1.freeze_stage1(*nets, run.dir / "stage1.pt", {
+            **_provenance(run), "settings": {net: asdict(_stage1_settings(c, net)) for net in s1.NETS}})
+    return True
+
+
+def _stage2_settings(c: RecipeConfig) -> s2.Stage2Settings:
+    return s2.Stage2Settings(epochs=c.stage2_epochs, batch_size=c.stage2_batch, lr=c.stage2_lr,
+                             num_points=c.num_points, features=c.features, net=c.stage2_net, seed=c.seed,
+                             checkpoint_every=c.checkpoint_every)
+
+
+def step_stage2(run: Run, budget: Budget, stop: StopFlag, max_steps: int | None = None) -> bool:
+    """Precompute the frozen stage-1 outputs once, then train stage 2 on them."""
+    c = run.config
+    stage1, _ = load_checkpoint(run.dir / "stage1.pt", "stage1")
+    inputs = run.dir / "stage2_inputs"
+    windows = load_windows(run.dir / "cache" / "train")
+    # Another seed than stage 1's: the views are fresh augmentations, not stage 1's first epochs.
+    views = PatchDataset(windows, _geometry(c), _augment(c), c.seed + 1)
+    torch.set_grad_enabled(False)
+    try:
+        complete = s2.precompute_inputs(windows, stage1, inputs, views, NormConstants(), c.stage2_views, budget)
+    finally:
+        torch.set_grad_enabled(True)
+    if not complete:
+        _log("stage2: out of time while precomputing stage-1 outputs; rerun to continue")
+        return False
+    dataset = s2.PointCloudDataset(inputs, training_mean_sizes(run), c.num_points, c.seed, c.patch_size)
+    outcome = s2.train_stage2(run.variant("stage2"), dataset, _stage2_settings(c), budget,
+                              {**_data_fingerprint(run), "views": c.stage2_views}, _provenance(run),
+                              max_steps=max_steps, stop=stop)
+    _log(f"stage2 ({c.features}): step {outcome.step}/{outcome.total_steps} ({outcome.steps_run} this call, "
+         f"{outcome.seconds:.0f} s)")
+    return outcome.finished
+
+
+def step_export(run: Run, budget: Budget, stop: StopFlag) -> bool:
+    """ONNX graphs + manifest of the trained nets, mean sizes of the training instances."""
+    c = run.config
+    stage1, train1 = load_checkpoint(run.dir / "stage1.pt", "stage1")
+    stage2, train2 = load_checkpoint(run.variant("stage2") / s2.CHECKPOINT_FILE, "stage2")
+    norm = NormConstants()
+    manifest = export_models(
+        run.variant("models"), stage1, s2.masked_for_export(stage2, train2["active_features"]),
+        patch_size=c.patch_size, num_points=c.num_points, mean_sizes=train2["mean_sizes"],
+        provenance={"trained": True, "data_seed": train1.get("data_seed"), "data": train1.get("data"),
+                    "command": run.command, "active_point_features": train2["active_features"],
+                    "training": {"stage1": train1, "stage2": train2}},
+        crop_scale=c.crop_scale, min_crop_px=c.min_crop_px, rgb_mean=norm.rgb_mean, rgb_std=norm.rgb_std,
+        depth_norm=norm.depth_norm(),
+    )
+    _log(f"export: wrote {manifest}")
+    return True
+
+
+def step_eval(run: Run, budget: Budget, stop: StopFlag) -> bool:
+    """Estimator over the test split -> predictions.jsonl (resumable), then the pose report."""
+    from transnet_infer.estimator import Estimator
+    from transnet_infer.metrics import PoseRecord, evaluate_poses
+
+    c = run.config
+    out = run.variant("eval")
+    out.mkdir(parents=True, exist_ok=True)
+    pred_path = out / "predictions.jsonl"
+    done = {}
+    if pred_path.exists():
+        for line in pred_path.read_text().splitlines():
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                break  # a line cut by a kill: that frame runs again
+            done[record["frame"]] = record
+    atomic_write_bytes(pred_path, "".join(json.dumps(r) + "\n" for r in done.values()).encode())
+    estimator = Estimator(run.variant("models"), threads=c.threads, seed=c.seed)
+    ds = ClearPoseDataset(run.data_root, load_true=False)
+    gt = []
+    with open(pred_path, "a") as f:
+        for ref in split_refs(run.data_root, resolve_split(run.data_root, "test", c.test_sets)):
+            frame = ds.load(ref)
+            gt.extend(PoseRecord.make(frame.key, i.object_id, i.category, i.R, i.t, i.size) for i in frame.instances)
+            if frame.key in done:
+                continue
+            if stop.requested or not budget.allows(5.0):
+                _log("eval: out of time; rerun to continue")
+                return False
+            categories = {i.object_id: i.category for i in frame.instances}
+            try:
+                record = estimator.estimate(frame.rgb, frame.depth, frame.K, frame.label, categories).to_dict(frame.key)
+            except InputError as exc:
+                record = {"frame": frame.key, "objects": [], "error": str(exc)}
+            done[frame.key] = record
+            f.write(json.dumps(record) + "\n")
+            f.flush()
+    preds = [{"frame": r["frame"], **o} for r in done.values() for o in r["objects"]]
+    report = evaluate_poses(gt, preds)
+    atomic_write_json(out / "metrics.json", {k: v for k, v in report.to_dict().items() if k != "instances"})
+    _log(f"eval ({c.features}): {len(done)} frames, mean " +
+         ", ".join(f"{k} {v:.1f}" for k, v in report.mean.items() if np.isfinite(v)))
+    return True
+
+
+def run_step(step: str, run: Run, budget: Budget, max_steps: int | None = None) -> bool:
+    """Run one step (or ``all``); True when it finished, False when it stopped early."""
+    if step not in STEPS:
+        raise InputError("step", f"must be one of {STEPS}, got {step!r}")
+    torch.set_num_threads(run.config.threads)
+    chain = ("data", "stage1", "stage2", "export", "eval") if step == "all" else (step,)
+    with StopFlag() as stop:
+        for name in chain:
+            fn = {"data": step_data, "stage1": step_stage1, "stage2": step_stage2, "export": step_export,
+                  "eval": step_eval}[name]
+            kwargs = {"max_steps": max_steps} if name in ("stage1", "stage2") else {}
+            if not fn(run, budget, stop, **kwargs):
+                return False
+    return True

@@ -1,0 +1,347 @@
+"""Stage-2 training on the frozen stage-1 nets' outputs (as in the paper).
+
+1. ``precompute_inputs`` crops ``views`` augmented patches per training instance once, runs the
+   frozen ``Stage1Net`` on them and stores RGB, completed depth, normals, the crop mask and the
+   box (one folder of ``.npy`` files per chunk, renamed into place whole: resumable; loaded
+   memory-mapped).
+2. ``PointCloudDataset`` samples fresh points every epoch with the runtime's
+   ``sample_indices`` / ``point_cloud`` / ``translation_prior`` from the pixels the Estimator
+   would sample (crop mask, completed depth > 0, finite normals), and forms the targets
+   ``t - t0``, the z and x axes, and ``size - mean size`` (training-instance means).
+3. ``train_stage2``: AdamW with linear warm-up and cosine annealing (the paper's Ranger is not
+   in torch), ``stage2_loss`` with symmetry.
+
+Feature variants: ``FEATURE_SETS`` names the active point features; the others are multiplied
+by 0 inside ``MaskedStage2`` — at training and, because the wrapper is what gets exported, in
+the stage-2 graph too, so the runtime needs no change to run a variant.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import shutil
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from export.losses import Stage2Prediction, Stage2Target, stage2_loss
+from export.nets import PointformerNet
+from export.to_onnx import save_checkpoint
+from export.train.data import InstanceWindow, NormConstants, PatchDataset
+from export.train.loop import (
+    DONE_FILE,
+    Budget,
+    LoopOutcome,
+    LoopSpec,
+    StopFlag,
+    atomic_write_json,
+    read_json,
+    run_loop,
+    warmup_cosine,
+)
+from export.train.stage1 import predict_stage1
+from transnet_infer.categories import BY_NAME, CATEGORIES
+from transnet_infer.crop import CropBox
+from transnet_infer.errors import InputError
+from transnet_infer.points import POINT_FEATURES, point_cloud, sample_indices, translation_prior
+
+FEATURE_SETS: Mapping[str, tuple[str, ...]] = {
+    "full": POINT_FEATURES,
+    # The generalized point cloud without the estimated normals.
+    "no_normals": ("r", "g", "b", "depth", "rx", "ry", "rz"),
+    # Completed depth and rays only: the back-projected point cloud (depth * ray / ray_z), standing
+    # in for an opaque-object method fed with completed depth.
+    "depth_only": ("depth", "rx", "ry", "rz"),
+}
+CHECKPOINT_FILE = "stage2.pt"
+_INPUT_FIELDS = ("rgb", "depth", "normals", "mask", "box", "K", "R", "t", "size", "category_id", "object_id",
+                 "window", "valid")
+
+
+def feature_mask(active: Sequence[str]) -> np.ndarray:
+    """(10,) float32: 1 for the active point features (``POINT_FEATURES`` order), else 0."""
+    unknown = sorted(set(active) - set(POINT_FEATURES))
+    if unknown or not active:
+        raise InputError("features", f"must be a non-empty subset of {POINT_FEATURES}, got {list(active)}")
+    return np.array([f in active for f in POINT_FEATURES], np.float32)
+
+
+class MaskedStage2(nn.Module):
+    """``PointformerNet`` whose inactive point features are zeroed: (points, xyz, category) ->
+    the six stage-2 outputs. Exported as is, so the graph applies the same mask."""
+
+    def __init__(self, net: PointformerNet, active: Sequence[str]):
+        super().__init__()
+        self.net = net
+        self.active = tuple(f for f in POINT_FEATURES if f in active)
+        self.register_buffer("feature_mask", torch.from_numpy(feature_mask(active)))
+
+    def forward(self, points: torch.Tensor, xyz: torch.Tensor, category: torch.Tensor):
+        return self.net(points * self.feature_mask, xyz, category)
+
+
+# ---------------------------------------------------------------- targets
+
+
+@dataclass(frozen=True)
+class Targets:
+    """Stage-2 targets of a batch, numpy (see ``export.losses.Stage2Target``)."""
+
+    t_res: np.ndarray  # (B, 3) t - t0
+    z_axis: np.ndarray  # (B, 3) R[:, 2]
+    x_axis: np.ndarray  # (B, 3) R[:, 0]
+    s_res: np.ndarray  # (B, 3) size - mean size
+    category_id: np.ndarray  # (B,) 1-based
+
+    def to_torch(self) -> Stage2Target:
+        f = torch.from_numpy
+        return Stage2Target(f(self.t_res.astype(np.float32)), f(self.z_axis.astype(np.float32)),
+                            f(self.x_axis.astype(np.float32)), f(self.s_res.astype(np.float32)),
+                            f(self.category_id.astype(np.int64)))
+
+
+def stage2_targets(R: np.ndarray, t: np.ndarray, size: np.ndarray, category_id: np.ndarray, t0: np.ndarray,
+                   mean_sizes: Mapping[str, Sequence[float]]) -> Targets:
+    """Residual targets of B instances.
+
+    Parameters
+    ----------
+    R : (B, 3, 3)
+        Object to camera rotations (columns: the object's x, y, z axes).
+    t : (B, 3)
+        Box centres, camera frame (m).
+    size : (B, 3)
+        Box extents (m).
+    category_id : (B,) int
+    t0 : (B, 3)
+        Translation priors (centroids of the sampled points).
+    mean_sizes : mapping category name -> (3,)
+        Size priors (the manifest's mean sizes: means over the training instances).
+    """
+    category_id = np.asarray(category_id, np.int64)
+    try:
+        s0 = np.array([mean_sizes[CATEGORIES[c - 1].name] for c in category_id], np.float64).reshape(-1, 3)
+    except KeyError as exc:
+        raise InputError("mean_sizes", f"no mean size for category {exc.args[0]!r}") from None
+    R = np.asarray(R, np.float64)
+    return Targets(np.asarray(t, np.float64) - t0, R[:, :, 2], R[:, :, 0], np.asarray(size, np.float64) - s0,
+                   category_id)
+
+
+# ---------------------------------------------------------------- precomputed stage-1 outputs
+
+
+def precompute_inputs(
+    windows: Sequence[InstanceWindow], stage1, out_dir: str | os.PathLike, dataset: PatchDataset,
+    norm: NormConstants, views: int, budget: Budget | None = None, chunk: int = 64,
+) -> bool:
+    """Run the frozen stage-1 net once over ``views`` augmented patches of every instance.
+
+    View v of item i is ``dataset.patch(v, i)`` (the seed of ``dataset`` fixes it); chunks of
+    ``chunk`` items are written as folders of ``.npy`` files renamed into place whole, so an
+    interrupted run resumes with the missing chunks. Returns False when the budget ran out.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for v in range(views):
+        for start in range(0, len(windows), chunk):
+            final = out_dir / f"v{v:02d}_{start:07d}"
+            if final.exists():
+                continue
+            if budget is not None and not budget.allows(5.0):
+                return False
+            items = range(start, min(start + chunk, len(windows)))
+            patches = [dataset.patch(v, i) for i in items]
+            depth, normals = predict_stage1(stage1, patches, norm)
+            ws = [windows[i] for i in items]
+            ok = _sampleable(np.stack([q.mask for q in patches]), depth, normals)
+            arrays = {
+                "rgb": np.stack([q.rgb for q in patches]), "depth": depth.astype(np.float32),
+                "normals": normals.astype(np.float32), "mask": np.stack([q.mask for q in patches]),
+                "box": np.array([[q.box.cx, q.box.cy, q.box.side] for q in patches], np.float64),
+                "K": np.stack([q.K for q in patches]), "R": np.stack([w.R for w in ws]),
+                "t": np.stack([w.t for w in ws]), "size": np.stack([w.size for w in ws]),
+                "category_id": np.array([BY_NAME[w.category].id for w in ws], np.int64),
+                "object_id": np.array([w.object_id for w in ws], np.int64),
+                "window": np.array(list(items), np.int64),
+                "valid": ok.reshape(len(ws), -1).any(axis=1),
+            }
+            tmp = out_dir / f".{final.name}.{os.getpid()}.tmp"
+            shutil.rmtree(tmp, ignore_errors=True)
+            tmp.mkdir()
+            for name, a in arrays.items():
+                np.save(tmp / f"{name}.npy", a)
+            os.replace(tmp, final)
+    return True
+
+
+def _sampleable(mask: np.ndarray, depth: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """The pixels the Estimator samples: in the crop mask, completed depth > 0, all finite."""
+    return mask & (depth > 0) & np.isfinite(depth) & np.isfinite(normals).all(axis=-1)
+
+
+class PointCloudDataset:
+    """Stage-2 samples from precomputed stage-1 outputs, fresh points every epoch.
+
+    Items are the (view, instance) pairs with at least one sampleable pixel.
+
+    Parameters
+    ----------
+    inputs_dir : path
+        Folder written by ``precompute_inputs``.
+    mean_sizes : mapping category name -> (3,)
+    num_points : int
+    seed : int
+        Point sampling seed.
+    patch_size : int
+    """
+
+    def __init__(self, inputs_dir: str | os.PathLike, mean_sizes: Mapping[str, Sequence[float]], num_points: int,
+                 seed: int, patch_size: int):
+        chunks = sorted(Path(inputs_dir).glob("v*_*"))
+        if not chunks:
+            raise InputError("inputs_dir", f"{inputs_dir} holds no precomputed stage-1 outputs")
+        self.arrays = [{name: np.load(c / f"{name}.npy", mmap_mode="r") for name in _INPUT_FIELDS} for c in chunks]
+        self.items = [(k, j) for k, a in enumerate(self.arrays) for j in np.flatnonzero(a["valid"])]
+        self.mean_sizes = {k: tuple(float(x) for x in v) for k, v in mean_sizes.items()}
+        self.num_points = num_points
+        self.seed = seed
+        self.patch_size = patch_size
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def sample(self, epoch: int, item: int) -> dict[str, np.ndarray]:
+        """Points, centred xyz, prior t0 and the pose fields of one item in one epoch."""
+        k, j = self.items[item]
+        a = self.arrays[k]
+        depth, normals = np.asarray(a["depth"][j]), np.asarray(a["normals"][j])
+        ok = _sampleable(np.asarray(a["mask"][j]), depth, normals)
+        seed = int(np.random.default_rng([self.seed, 0x5A3, epoch]).integers(2**62))
+        idx = sample_indices(ok, self.num_points, seed, item)
+        cx, cy, side = a["box"][j]
+        u, v = CropBox(float(cx), float(cy), float(side), self.patch_size).patch_pixel_centres()
+        features, xyz = point_cloud(np.asarray(a["rgb"][j]), depth, normals, u, v, np.asarray(a["K"][j]), idx)
+        t0 = translation_prior(xyz)
+        return {"points": features, "xyz": (xyz - t0).astype(np.float32), "t0": t0, "R": np.asarray(a["R"][j]),
+                "t": np.asarray(a["t"][j]), "size": np.asarray(a["size"][j]),
+                "category_id": int(a["category_id"][j])}
+
+    def batch(self, epoch: int, items: Sequence[int]) -> tuple[tuple[torch.Tensor, ...], Targets]:
+        """((points, xyz, one-hot), targets) of a batch."""
+        s = [self.sample(epoch, int(i)) for i in items]
+        cat = np.array([x["category_id"] for x in s])
+        onehot = np.zeros((len(s), len(CATEGORIES)), np.float32)
+        onehot[np.arange(len(s)), cat - 1] = 1.0
+        targets = stage2_targets(np.stack([x["R"] for x in s]), np.stack([x["t"] for x in s]),
+                                 np.stack([x["size"] for x in s]), cat, np.stack([x["t0"] for x in s]),
+                                 self.mean_sizes)
+        inputs = (torch.from_numpy(np.stack([x["points"] for x in s])),
+                  torch.from_numpy(np.stack([x["xyz"] for x in s])), torch.from_numpy(onehot))
+        return inputs, targets
+
+
+# ---------------------------------------------------------------- training
+
+
+@dataclass(frozen=True)
+class Stage2Settings:
+    """Hyperparameters of the stage-2 training.
+
+    Attributes
+    ----------
+    epochs, batch_size : int
+    lr, weight_decay : float
+        AdamW peak learning rate and decoupled weight decay.
+    warmup : float
+        Fraction of the steps spent in the linear warm-up (then cosine annealing to 0).
+    num_points : int
+        N, points per instance.
+    features : str
+        Key of ``FEATURE_SETS``.
+    net : mapping
+        ``PointformerNet`` arguments (empty: its defaults).
+    seed : int
+    checkpoint_every : int
+    """
+
+    epochs: int = 30
+    batch_size: int = 16
+    lr: float = 3e-4
+    weight_decay: float = 1e-2
+    warmup: float = 0.05
+    num_points: int = 512
+    features: str = "full"
+    net: Mapping[str, int] | None = None
+    seed: int = 0
+    checkpoint_every: int = 100
+
+    def __post_init__(self):
+        if self.features not in FEATURE_SETS:
+            raise InputError("features", f"must be one of {sorted(FEATURE_SETS)}, got {self.features!r}")
+        if not 0 <= self.warmup < 1:
+            raise InputError("warmup", f"must be a fraction in [0, 1), got {self.warmup}")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["net"] = dict(self.net or {})
+        return d
+
+
+def build_model(settings: Stage2Settings) -> MaskedStage2:
+    torch.manual_seed(settings.seed)
+    return MaskedStage2(PointformerNet(**dict(settings.net or {})), FEATURE_SETS[settings.features])
+
+
+def stage2_step_loss(model: nn.Module, batch):
+    inputs, targets = batch
+    return stage2_loss(Stage2Prediction(*model(*inputs)), targets.to_torch())
+
+
+def train_stage2(
+    out_dir: str | os.PathLike, dataset: PointCloudDataset, settings: Stage2Settings, budget: Budget,
+    data_fingerprint: Mapping[str, Any], provenance: Mapping[str, Any], *, max_steps: int | None = None,
+    stop: StopFlag | None = None,
+) -> LoopOutcome:
+    """Train (or resume) stage 2 in ``out_dir``; writes ``stage2.pt`` (``save_checkpoint`` of the
+    inner ``PointformerNet``, provenance with ``active_features`` and ``mean_sizes``) and
+    ``done.json`` when finished."""
+    out_dir = Path(out_dir)
+    if (out_dir / DONE_FILE).exists():
+        done = read_json(out_dir / DONE_FILE)
+        return LoopOutcome(True, done["step"], done["step"], 0.0, 0)
+    model = build_model(settings)
+    spec = LoopSpec(settings.epochs, settings.batch_size, settings.seed, settings.checkpoint_every, {
+        "settings": settings.to_dict(), "data": dict(data_fingerprint), "mean_sizes": dataset.mean_sizes,
+        "items": len(dataset),
+    })
+    total = settings.epochs * spec.steps_per_epoch(len(dataset))
+    optimizer = torch.optim.AdamW(model.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
+    schedule = functools.partial(warmup_cosine, total=total, warmup=max(1, round(settings.warmup * total)))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
+    outcome = run_loop(out_dir, model, optimizer, scheduler, len(dataset), dataset.batch, stage2_step_loss, spec,
+                       budget, max_steps=max_steps, stop=stop)
+    if outcome.finished:
+        path = out_dir / CHECKPOINT_FILE
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        save_checkpoint(tmp, model.net, "stage2", {
+            **provenance, "active_features": list(model.active), "mean_sizes": dataset.mean_sizes,
+            "num_points": settings.num_points, "settings": settings.to_dict(),
+        })
+        os.replace(tmp, path)
+        atomic_write_json(out_dir / DONE_FILE, {"step": outcome.step, "settings": settings.to_dict()})
+    return outcome
+
+
+def masked_for_export(net: PointformerNet, active: Sequence[str]) -> nn.Module:
+    """The module to export: the net itself when every feature is active, else ``MaskedStage2``."""
+    if tuple(active) == POINT_FEATURES:
+        return net
+    return MaskedStage2(net, active).eval()
+
