@@ -16,7 +16,7 @@ from export.train import stage1 as s1
 from export.train import stage2 as s2
 from export.train.__main__ import EXIT_STOPPED
 from export.train.__main__ import main as train_main
-from export.train.augment import AugmentConfig, color_jitter, crop_jitter, depth_dropout, mask_noise
+from export.train.augment import AugmentConfig, color_jitter, crop_jitter, degrade, depth_dropout, mask_noise
 from export.train.data import (
     CacheSettings,
     NormConstants,
@@ -75,6 +75,20 @@ def test_augmentations_keep_shapes_dtypes_and_are_seeded(tiny):
         np.testing.assert_array_equal(a, b)
     assert not np.array_equal(outs[0][0], outs[2][0])
     assert not np.array_equal(outs[0][3], outs[2][3])
+
+
+def test_degrade_blurs_and_adds_noise_seeded():
+    rgb = np.zeros((32, 32, 3), np.uint8)
+    rgb[:, 16:] = 200  # a vertical edge
+    sharp = replace(AugmentConfig.off(), pixel_noise=4.0)
+    blurry = replace(AugmentConfig.off(), blur=1.0, blur_sigma=1.5)
+    a = degrade(rgb, sharp, np.random.default_rng(3))
+    np.testing.assert_array_equal(a, degrade(rgb, sharp, np.random.default_rng(3)))
+    assert a.dtype == np.uint8 and a.shape == rgb.shape
+    assert 0 < np.abs(a.astype(int) - rgb).mean() < 6  # noise, no blur: the edge stays
+    b = degrade(rgb, blurry, np.random.default_rng(3))
+    assert 0 < b[0, 15, 0] < 200 and 0 < b[0, 16, 0] < 200  # the edge is smeared
+    np.testing.assert_array_equal(degrade(rgb, AugmentConfig.off(), np.random.default_rng(0)), rgb)
 
 
 def test_mask_noise_erodes_dilates_and_punches_holes():

@@ -4,7 +4,9 @@
 - mask noise (erosion, dilation, holes), as an instance segmenter's masks have, applied to the
   mask that places the crop and from which points are sampled, never to the loss mask;
 - crop jitter: the ``jitter`` argument of ``transnet_infer.crop.box_from_mask``;
-- raw-depth dropout: extra elliptic holes in the sensor depth (optional).
+- raw-depth dropout: extra elliptic holes in the sensor depth;
+- image degradation: Gaussian blur and pixel noise, so that patches upsampled from low-resolution
+  renders and sharp, noisy camera images look alike to the networks.
 
 Every function draws only from the ``numpy.random.Generator`` it is given, in a fixed order, so
 an augmented sample is a pure function of its generator's seed.
@@ -48,9 +50,15 @@ class AugmentConfig:
     crop_scale : float
         Crop-side jitter, factor uniform in ``[1 - x, 1 + x]``.
     depth_dropout : float
-        Probability of punching extra holes into the raw depth (0 = off, the default).
+        Probability of punching extra holes into the raw depth.
     depth_holes : int
         Largest number of such holes.
+    blur : float
+        Probability of a Gaussian blur of the RGB patch.
+    blur_sigma : float
+        Largest blur sigma, pixels of the patch.
+    pixel_noise : float
+        Largest standard deviation of additive Gaussian pixel noise, in units of 255.
     """
 
     brightness: float = 0.25
@@ -64,8 +72,11 @@ class AugmentConfig:
     hole_radius: float = 0.12
     crop_shift: float = 0.05
     crop_scale: float = 0.1
-    depth_dropout: float = 0.0
+    depth_dropout: float = 0.3
     depth_holes: int = 3
+    blur: float = 0.3
+    blur_sigma: float = 1.5
+    pixel_noise: float = 4.0
 
     def __post_init__(self):
         for f in fields(self):
@@ -75,7 +86,7 @@ class AugmentConfig:
         for name in ("brightness", "contrast", "saturation", "crop_scale"):
             if getattr(self, name) >= 1:
                 raise InputError(f"augment.{name}", f"must be < 1 (factors 1 - x stay > 0), got {getattr(self, name)}")
-        for name in ("mask_noise", "depth_dropout"):
+        for name in ("mask_noise", "depth_dropout", "blur"):
             if getattr(self, name) > 1:
                 raise InputError(f"augment.{name}", f"is a probability, got {getattr(self, name)}")
 
@@ -211,3 +222,26 @@ def depth_dropout(depth: np.ndarray, cfg: AugmentConfig, rng: np.random.Generato
     out = depth.copy()
     out[_ellipses(depth.shape, n, centres, radii, angles)] = 0
     return out
+
+
+def degrade(rgb: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator) -> np.ndarray:
+    """Blur (with probability ``cfg.blur``) and add Gaussian pixel noise to a uint8 RGB patch.
+
+    Parameters
+    ----------
+    rgb : (H, W, 3) uint8
+
+    Returns
+    -------
+    (H, W, 3) uint8
+        Same shape; noise of a standard deviation uniform in ``[0, cfg.pixel_noise]`` / 255.
+    """
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise InputError("rgb", f"must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+    apply, sigma, std = rng.uniform(size=3)
+    noise = rng.standard_normal(rgb.shape, dtype=np.float32)
+    x = rgb.astype(np.float32)
+    if apply < cfg.blur and cfg.blur_sigma > 0:
+        x = cv2.GaussianBlur(x, (0, 0), sigmaX=max(0.3, float(sigma) * cfg.blur_sigma))
+    x = x + noise * np.float32(std * cfg.pixel_noise)
+    return np.clip(np.rint(x), 0, 255).astype(np.uint8)

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from export.to_onnx import DEFAULT_DEPTH_NORM, DEFAULT_RGB_MEAN, DEFAULT_RGB_STD
-from export.train.augment import AugmentConfig, color_jitter, crop_jitter, depth_dropout, mask_noise
+from export.train.augment import AugmentConfig, color_jitter, crop_jitter, degrade, depth_dropout, mask_noise
 from export.train.loop import Budget, atomic_write_bytes, atomic_write_json, read_json
 from transnet_infer import camera, imageio, normalize
 from transnet_infer.crop import CropBox, box_from_mask, crop_instance, crop_patch
@@ -458,7 +458,7 @@ def make_patch(w: InstanceWindow, geometry: PatchGeometry, augment: AugmentConfi
     depth = imageio.depth_to_metres(w.depth_raw, DEPTH_UNIT)
     rgb_p, depth_p, mask_p = crop_instance(w.rgb, depth, crop_mask, box)
     depth_p = depth_dropout(depth_p, augment, rng)
-    rgb_p = color_jitter(rgb_p, augment, rng)
+    rgb_p = degrade(color_jitter(rgb_p, augment, rng), augment, rng)
     depth_true = crop_patch(imageio.depth_to_metres(w.depth_true_raw, DEPTH_UNIT), box, cv2.INTER_NEAREST)
     normals = imageio.decode_normals(crop_patch(w.normals_enc, box, cv2.INTER_NEAREST))
     return Patch(rgb=rgb_p, depth=depth_p, mask=mask_p, true_mask=crop_patch(w.mask, box, cv2.INTER_NEAREST),

@@ -82,7 +82,7 @@ class RecipeConfig:
     seed: int = 0
     threads: int = 2
     augment: bool = True
-    depth_dropout: float = 0.0
+    depth_dropout: float = 0.3
     checkpoint_every: int = 200
     depth_epochs: int = 8
     depth_batch: int = 8
