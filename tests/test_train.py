@@ -325,6 +325,9 @@ def test_recipe_all_steps_on_the_tiny_set(tiny, tmp_path):
     assert train_main(["stage1", *common]) == 1  # no cache yet: the error names the missing index
     assert train_main(["data", *common]) == 0
     assert train_main(["stage1", "--run-dir", str(run), "--max-steps", "2"]) == EXIT_STOPPED
+    # One net alone (two processes can share the work): it finishes, but the freeze waits for the other.
+    assert train_main(["stage1", "--run-dir", str(run), "--net", "depth"]) == EXIT_STOPPED
+    assert (run / "depth" / s1.NET_FILE).exists() and not (run / "stage1.pt").exists()
     assert train_main(["all", "--run-dir", str(run), "--features", "no_normals"]) == 0
     manifest = json.loads((run / "models_no_normals" / "manifest.json").read_text())
     assert manifest["provenance"]["active_point_features"] == list(s2.FEATURE_SETS["no_normals"])

@@ -41,6 +41,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--run-dir", default=str(DEFAULT_RUN_DIR), help=f"run folder (default {DEFAULT_RUN_DIR})")
     p.add_argument("--max-minutes", type=float, default=None, help="stop cleanly (state saved) within this time")
     p.add_argument("--max-steps", type=int, default=None, help="stop a training after this many steps (smoke tests)")
+    p.add_argument("--net", choices=("depth", "normals"), action="append", default=None,
+                   help="stage1 step: train only this net (repeatable); two processes can train both side by side")
     defaults = RecipeConfig()
     for f in fields(RecipeConfig):
         flag = "--" + f.name.replace("_", "-")
@@ -68,7 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     command = shlex.join(["python", "-m", "export.train", *argv])
     try:
         run = open_run(args.run_dir, overrides, command)
-        finished = run_step(args.step, run, Budget(args.max_minutes), args.max_steps)
+        finished = run_step(args.step, run, Budget(args.max_minutes), args.max_steps,
+                            tuple(args.net) if args.net else None)
     except TransNetError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

@@ -248,13 +248,18 @@ def _stage1_settings(c: RecipeConfig, net: str) -> s1.Stage1Settings:
                    checkpoint_every=c.checkpoint_every)
 
 
-def step_stage1(run: Run, budget: Budget, stop: StopFlag, max_steps: int | None = None) -> bool:
-    """Train the depth net, then the normal net, then freeze both into ``stage1.pt``."""
+def step_stage1(run: Run, budget: Budget, stop: StopFlag, max_steps: int | None = None,
+                nets: tuple[str, ...] | None = None) -> bool:
+    """Train the depth net, then the normal net, then freeze both into ``stage1.pt``.
+
+    ``nets`` trains only those (two processes can then train the two nets side by side, one
+    core each); the freeze waits until both are done.
+    """
     c = run.config
     windows = load_windows(run.dir / "cache" / "train")
     dataset = PatchDataset(windows, _geometry(c), _augment(c), c.seed)
     fingerprint = _data_fingerprint(run)
-    for net in s1.NETS:
+    for net in nets or s1.NETS:
         settings = _stage1_settings(c, net)
         outcome = s1.train_stage1(run.dir / net, dataset, settings, NormConstants(), budget, fingerprint,
                                   max_steps=max_steps, stop=stop)
@@ -262,6 +267,9 @@ def step_stage1(run: Run, budget: Budget, stop: StopFlag, max_steps: int | None 
              f"{outcome.seconds:.0f} s)")
         if not outcome.finished:
             return False
+    if any(not (run.dir / net / s1.NET_FILE).exists() for net in s1.NETS):
+        _log("stage1: waiting for the other net; run the stage1 step again once it is trained")
+        return False
     if not (run.dir / "stage1.pt").exists():
         nets = [s1.load_net(run.dir / net / s1.NET_FILE, net) for net in s1.NETS]
         s1.freeze_stage1(*nets, run.dir / "stage1.pt", {
@@ -365,8 +373,12 @@ def step_eval(run: Run, budget: Budget, stop: StopFlag) -> bool:
     return True
 
 
-def run_step(step: str, run: Run, budget: Budget, max_steps: int | None = None) -> bool:
-    """Run one step (or ``all``); True when it finished, False when it stopped early."""
+def run_step(step: str, run: Run, budget: Budget, max_steps: int | None = None,
+             nets: tuple[str, ...] | None = None) -> bool:
+    """Run one step (or ``all``); True when it finished, False when it stopped early.
+
+    ``nets`` restricts the stage1 step to some of its nets (see ``step_stage1``).
+    """
     if step not in STEPS:
         raise InputError("step", f"must be one of {STEPS}, got {step!r}")
     torch.set_num_threads(run.config.threads)
@@ -376,6 +388,8 @@ def run_step(step: str, run: Run, budget: Budget, max_steps: int | None = None) 
             fn = {"data": step_data, "stage1": step_stage1, "stage2": step_stage2, "export": step_export,
                   "eval": step_eval}[name]
             kwargs = {"max_steps": max_steps} if name in ("stage1", "stage2") else {}
+            if name == "stage1":
+                kwargs["nets"] = nets
             if not fn(run, budget, stop, **kwargs):
                 return False
     return True
