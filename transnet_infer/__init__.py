@@ -13,7 +13,7 @@ from __future__ import annotations
 from importlib import import_module
 from typing import TYPE_CHECKING
 
-from .errors import DatasetError, InputError, MissingDependencyError, ModelError, TransNetError
+from .errors import DatasetError, InputError, MissingDependencyError, ModelError, OutputError, TransNetError
 
 __version__ = "0.1.0"
 
@@ -36,6 +36,7 @@ __all__ = [
     "Manifest",
     "MissingDependencyError",
     "ModelError",
+    "OutputError",
     "SkippedInstance",
     "TransNetError",
     "__version__",

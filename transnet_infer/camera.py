@@ -46,8 +46,15 @@ def check_intrinsics(K, argument: str = "K") -> np.ndarray:
     if not np.array_equal(k[2], [0.0, 0.0, 1.0]):
         raise InputError(argument, f"bottom row must be [0, 0, 1], got {k[2].tolist()}")
     # With bottom row [0, 0, 1], det = fx * fy - s * K[1, 0]; a non-zero K[1, 0] can cancel it.
-    if abs(np.linalg.det(k)) <= 1e-12 * k[0, 0] * k[1, 1]:
+    # Judged relative to fx * fy, and apart from it: fx * fy itself over- or underflows for
+    # absurd focal lengths, and the rays divide by det.
+    with np.errstate(over="ignore", under="ignore", invalid="ignore"):
+        relative = 1.0 - (k[0, 1] / k[0, 0]) * (k[1, 0] / k[1, 1])
+        det = k[0, 0] * k[1, 1] * relative
+    if not abs(relative) > 1e-12:
         raise InputError(argument, "is singular")
+    if not (np.isfinite(det) and abs(det) >= np.finfo(np.float64).tiny):
+        raise InputError(argument, f"determinant fx * fy - s * K[1, 0] = {det} is outside the float64 range")
     return k
 
 

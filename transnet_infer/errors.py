@@ -53,6 +53,27 @@ class DatasetError(TransNetError):
         super().__init__(f"{where}: {problem}")
 
 
+class OutputError(TransNetError):
+    """An output file or folder cannot be written: not a folder, read-only, disk full, ...
+
+    Unlike a frame's DatasetError it stops a ``predict`` run: every later frame would fail alike.
+
+    Attributes
+    ----------
+    path : str
+        The file or folder that could not be written.
+    """
+
+    def __init__(self, path: object, problem: str):
+        self.path = str(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}")
+
+    def __reduce__(self):
+        # Rebuilt from both arguments, so that it crosses the boundary of a worker process intact.
+        return type(self), (self.path, self.problem)
+
+
 class MissingDependencyError(TransNetError, ImportError):
     """An optional dependency is needed for this feature; the message names the extra to install."""
 

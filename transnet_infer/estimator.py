@@ -22,12 +22,19 @@ DEFAULT_CHUNK = 16
 
 @dataclass(frozen=True)
 class _Request:
-    """One instance asked for: its key, mask, category and detection score."""
+    """One instance asked for, already cropped: key, category, detection score, box and patches.
+
+    The full-size mask is dropped as soon as it is cropped, so a frame's memory grows by a few
+    patches per instance, not by an image per instance (60 masks of an 8K frame are 2 GB).
+    """
 
     object_id: int
-    mask: np.ndarray
     category: Category
     score: float
+    box: crop.CropBox
+    rgb: np.ndarray
+    depth: np.ndarray
+    mask: np.ndarray
 
 
 class Estimator:
@@ -49,12 +56,15 @@ class Estimator:
         instance's key, so equal inputs give equal answers in any order and from any thread.
     chunk_size : int
         At most this many instances go through a graph in one call; bounds memory for frames
-        with many instances.
+        with many instances. onnxruntime's CPU arena grows with it: about 110 MB at 1, 250 MB
+        at 4, 840 MB at 16 for the bundled graphs (docs/RELIABILITY.md).
 
     Notes
     -----
-    Thread safety: one Estimator may be shared by any number of threads. ``estimate`` keeps no
-    state between calls and onnxruntime sessions are safe for concurrent ``run`` calls.
+    Thread safety: one Estimator may be shared by any number of threads, without a lock.
+    ``estimate`` keeps no state between calls and onnxruntime sessions are safe for concurrent
+    ``run`` calls; concurrent calls give bit-for-bit the answers of sequential ones
+    (tests/test_concurrency.py: 8 threads, 50 calls each).
     """
 
     def __init__(
@@ -149,42 +159,46 @@ class Estimator:
         shape = rgb.shape[:2]
         depth_m = _check_depth(depth, shape, depth_unit)
         K = camera.check_intrinsics(K)
-        requests, skipped = self._requests(masks, categories, scores, shape)
+        m = self.manifest
         timings: dict[str, float] = {}
 
-        m = self.manifest
+        def cropped(object_id: int, mask: np.ndarray, category: Category, score: float) -> _Request:
+            box = crop.box_from_mask(mask, m.crop_scale, m.min_crop_px, m.patch_size)
+            return _Request(object_id, category, score, box, *crop.crop_instance(rgb, depth_m, mask, box))
+
         t0 = time.perf_counter()
-        boxes, rgb_p, depth_p, mask_p = [], [], [], []
-        for r in requests:
-            box = crop.box_from_mask(r.mask, m.crop_scale, m.min_crop_px, m.patch_size)
-            a, b, c = crop.crop_instance(rgb, depth_m, r.mask, box)
-            boxes.append(box)
-            rgb_p.append(a)
-            depth_p.append(b)
-            mask_p.append(c)
+        requests, skipped = self._requests(masks, categories, scores, shape, cropped)
         timings["crop"] = time.perf_counter() - t0
 
         estimates: list[InstanceEstimate] = []
         if requests:
-            estimates, late_skips = self._run(requests, boxes, rgb_p, depth_p, mask_p, depth_m, K, timings)
+            estimates, late_skips = self._run(requests, depth_m, K, timings)
             skipped.extend(late_skips)
         timings["total"] = time.perf_counter() - t_start
         order = {r.object_id: i for i, r in enumerate(requests)}
         estimates.sort(key=lambda e: order[e.object_id])
         return FrameEstimate(tuple(estimates), tuple(skipped), timings)
 
-    def _run(self, requests, boxes, rgb_p, depth_p, mask_p, depth_m, K, timings):
+    def _run(self, requests: list[_Request], depth_m, K, timings):
         m = self.manifest
         dn = m.depth_norm
         t0 = time.perf_counter()
-        frame_valid = depth_m[normalize.valid_depth(depth_m, dn.range_min, dn.range_max)]
-        fallback = float(np.median(frame_valid)) if frame_valid.size else None
-        if fallback is None:
-            raise InputError("depth", f"has no pixel inside the models' depth range [{dn.range_min}, {dn.range_max}] m")
+        depth_p = np.stack([r.depth for r in requests])
+        fallback = None
+        # The frame's median depth stands in for patches without a valid depth. Only computed when one
+        # needs it: on an 8K frame it costs about a gigabyte of temporaries.
+        if not normalize.valid_depth(depth_p, dn.range_min, dn.range_max).reshape(len(requests), -1).any(axis=1).all():
+            frame_valid = depth_m[normalize.valid_depth(depth_m, dn.range_min, dn.range_max)]
+            if not frame_valid.size:
+                raise InputError(
+                    "depth", f"has no pixel inside the models' depth range [{dn.range_min}, {dn.range_max}] m"
+                )
+            fallback = float(np.median(frame_valid))
         d_norm, lo, hi = normalize.normalize_depth(
-            np.stack(depth_p), dn.range_min, dn.range_max, dn.margin, dn.min_span, fallback=fallback
+            depth_p, dn.range_min, dn.range_max, dn.margin, dn.min_span, fallback=fallback
         )
-        feeds = {"rgb": normalize.normalize_rgb(np.stack(rgb_p), m.rgb_mean, m.rgb_std), "depth": d_norm[:, None]}
+        rgb_n = normalize.normalize_rgb(np.stack([r.rgb for r in requests]), m.rgb_mean, m.rgb_std)
+        feeds = {"rgb": rgb_n, "depth": d_norm[:, None]}
         out1 = self._models.run("stage1", feeds, self.chunk_size)
         depth_c = normalize.denormalize_depth(out1["depth_out"][:, 0], lo, hi)
         normals = np.transpose(out1["normals"], (0, 2, 3, 1))
@@ -194,15 +208,15 @@ class Estimator:
         keep, feats, xyzs, priors, skipped = [], [], [], [], []
         n_cat = len(m.categories)
         for i, r in enumerate(requests):
-            ok = mask_p[i] & (depth_c[i] > 0) & np.isfinite(depth_c[i]) & np.isfinite(normals[i]).all(axis=-1)
+            ok = r.mask & (depth_c[i] > 0) & np.isfinite(depth_c[i]) & np.isfinite(normals[i]).all(axis=-1)
             if not ok.any():
                 skipped.append(
                     SkippedInstance(r.object_id, r.category.name, "no pixel of the mask has a positive completed depth")
                 )
                 continue
             idx = points.sample_indices(ok, self.num_points, self.seed, r.object_id)
-            u, v = boxes[i].patch_pixel_centres()
-            f, xyz = points.point_cloud(rgb_p[i], depth_c[i], normals[i], u, v, K, idx)
+            u, v = r.box.patch_pixel_centres()
+            f, xyz = points.point_cloud(r.rgb, depth_c[i], normals[i], u, v, K, idx)
             prior = points.translation_prior(xyz)
             keep.append(r)
             feats.append(f)
@@ -254,7 +268,8 @@ class Estimator:
             known = ", ".join(f"{c.id}={c.name}" for c in self.manifest.categories)
             raise InputError(argument, f"unknown category {key!r} (known: {known})") from None
 
-    def _requests(self, masks, categories, scores, shape) -> tuple[list[_Request], list[SkippedInstance]]:
+    def _requests(self, masks, categories, scores, shape, cropped) -> tuple[list[_Request], list[SkippedInstance]]:
+        """Validate masks, categories and scores; ``cropped(key, mask, category, score)`` makes each request."""
         if not isinstance(masks, np.ndarray):
             try:
                 masks = np.asarray(masks)
@@ -263,12 +278,12 @@ class Estimator:
         if masks.ndim == 2 and masks.dtype == bool:
             masks = masks[None]
         if masks.ndim == 2:
-            return self._from_label(masks, categories, scores, shape)
+            return self._from_label(masks, categories, scores, shape, cropped)
         if masks.ndim == 3:
-            return self._from_stack(masks, categories, scores, shape)
+            return self._from_stack(masks, categories, scores, shape, cropped)
         raise InputError("masks", f"must be a label image (H, W) or a mask stack (n, H, W), got shape {masks.shape}")
 
-    def _from_label(self, label, categories, scores, shape):
+    def _from_label(self, label, categories, scores, shape, cropped):
         if label.shape != shape:
             raise InputError("masks", f"label image has shape {label.shape}, the image is {shape}")
         if not np.issubdtype(label.dtype, np.integer):
@@ -286,10 +301,10 @@ class Estimator:
             if not mask.any():
                 skipped.append(SkippedInstance(int(key), category.name, "empty mask: the id is not in the label image"))
                 continue
-            requests.append(_Request(int(key), mask, category, _score(scores, key, f"scores[{key}]")))
+            requests.append(cropped(int(key), mask, category, _score(scores, key, f"scores[{key}]")))
         return requests, skipped
 
-    def _from_stack(self, stack, categories, scores, shape):
+    def _from_stack(self, stack, categories, scores, shape, cropped):
         if stack.shape[1:] != shape:
             raise InputError("masks", f"mask stack has shape {stack.shape}, the image is {shape}")
         if stack.dtype != bool and not np.issubdtype(stack.dtype, np.integer):
@@ -307,7 +322,7 @@ class Estimator:
             if not mask.any():
                 skipped.append(SkippedInstance(i, category.name, "empty mask"))
                 continue
-            requests.append(_Request(i, mask, category, _score(scores, i, f"scores[{i}]")))
+            requests.append(cropped(i, mask, category, _score(scores, i, f"scores[{i}]")))
         return requests, skipped
 
 
@@ -350,18 +365,23 @@ def _check_depth(depth: Any, shape: tuple[int, int], depth_unit: float | None) -
         or depth_unit <= 0
     ):
         raise InputError("depth_unit", f"must be a positive number of metres per unit, got {depth_unit!r}")
-    if np.issubdtype(depth.dtype, np.floating):
-        d = depth.astype(np.float64) * (1.0 if depth_unit is None else float(depth_unit))
-    elif np.issubdtype(depth.dtype, np.integer) and depth.dtype != np.bool_:
-        if depth_unit is None:
-            raise InputError(
-                "depth_unit", f"is required for integer depth (dtype {depth.dtype}); e.g. 0.001 for millimetres"
-            )
-        d = depth.astype(np.float64) * float(depth_unit)
-    else:
+    if np.issubdtype(depth.dtype, np.integer) and depth.dtype != np.bool_ and depth_unit is None:
+        raise InputError(
+            "depth_unit", f"is required for integer depth (dtype {depth.dtype}); e.g. 0.001 for millimetres"
+        )
+    if not (np.issubdtype(depth.dtype, np.floating) or np.issubdtype(depth.dtype, np.integer)) or (
+        depth.dtype == np.bool_
+    ):
         raise InputError("depth", f"must be a float (metres) or integer (raw units) array, got dtype {depth.dtype}")
-    with np.errstate(invalid="ignore"):
-        valid = np.isfinite(d) & (d > 0)
-    if not valid.any():
+    # In place on one float64 copy: an 8K frame's depth is 265 MB in float64, so temporaries count.
+    d = depth.astype(np.float64)
+    if depth_unit is not None:
+        d *= float(depth_unit)
+    with np.errstate(invalid="ignore", over="ignore"):
+        d[~(np.isfinite(d) & (d > 0))] = 0.0
+        metres = d.astype(np.float32)
+    # A depth beyond float32 becomes inf: invalid like any other.
+    metres[~np.isfinite(metres)] = 0.0
+    if not metres.any():
         raise InputError("depth", "has no valid pixel (all zero, NaN, inf or negative)")
-    return np.where(valid, d, 0.0).astype(np.float32)
+    return metres

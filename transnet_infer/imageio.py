@@ -57,11 +57,16 @@ def _read_image(path: str | Path) -> np.ndarray:
         data = path.read_bytes()
     except OSError as exc:
         raise DatasetError(path, f"cannot read: {exc}") from exc
+    if not data:
+        raise DatasetError(path, "empty file (0 bytes)")
     if data.startswith(_PNG_SIGNATURE):
         problem = _png_structure_problem(data)
         if problem:
             raise DatasetError(path, problem)
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    try:
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    except cv2.error as exc:  # OpenCV asserts on some malformed inputs instead of returning None
+        raise DatasetError(path, f"not a decodable image ({len(data)} bytes): {exc.err}") from None
     if image is None:
         raise DatasetError(path, f"not a decodable image ({len(data)} bytes)")
     return image

@@ -84,6 +84,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=_positive_int, default=1, metavar="W",
                    help="processes over frames, each with its own Estimator (default 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar even on a terminal")
+    p.add_argument("--engine", choices=("local", "ray"), default="local",
+                   help="local: this machine (--workers); ray: a Ray cluster through Ray Data, needs the 'ray' "
+                        "extra (docs/SCALING.md)")
+    p.add_argument("--address", metavar="ADDR",
+                   help="ray: join this running cluster (ray start --head prints it; 'auto': this node's); "
+                        "default: a local Ray runtime for the run")
+    p.add_argument("--actors", type=_positive_int, metavar="N",
+                   help="ray: actors, each with its own Estimator (default: the cluster's CPUs / --threads)")
+    p.add_argument("--batch-size", type=_positive_int, metavar="B", help="ray: frames per Ray task (default 4)")
     _estimator_options(p)
 
     p = commands.add_parser("eval", help="score predictions against a dataset's ground truth (SPEC section 5)",
@@ -111,9 +120,26 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _ray_options(parser: argparse.ArgumentParser, args: argparse.Namespace):
+    """The RayOptions of ``predict --engine ray`` (None for the local engine); usage errors exit 2."""
+    ray_only = [name for name, value in (("--address", args.address), ("--actors", args.actors),
+                                         ("--batch-size", args.batch_size)) if value is not None]
+    if args.engine != "ray":
+        if ray_only:
+            parser.error(f"{', '.join(ray_only)}: only with --engine ray")
+        return None
+    if args.workers != 1:
+        parser.error("--workers: the local engine's; with --engine ray use --actors")
+    from .ray_engine import DEFAULT_BATCH_SIZE, RayOptions
+
+    return RayOptions(address=args.address, actors=args.actors,
+                      batch_size=args.batch_size if args.batch_size is not None else DEFAULT_BATCH_SIZE)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``transnet-infer``; returns the exit status."""
-    args = build_parser().parse_args(sys.argv[1:] if argv is None else list(argv))
+    parser = build_parser()
+    args = parser.parse_args(sys.argv[1:] if argv is None else list(argv))
     if args.command == "predict":
         from .predict import PredictOptions, run_predict
 
@@ -121,7 +147,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             input=args.input, out=args.out, vis=args.vis, bop=args.bop, overwrite=args.overwrite,
             fail_fast=args.fail_fast, models=args.models, providers=args.providers, threads=args.threads,
             num_points=args.num_points, seed=args.seed, workers=args.workers,
-            progress=sys.stdout.isatty() and not args.no_progress,
+            progress=sys.stdout.isatty() and not args.no_progress, ray=_ray_options(parser, args),
         ))
     if args.command == "eval":
         from .evaluate import run_eval

@@ -4,7 +4,9 @@ Guarantees (docs/CLI.md): every file other than predictions.jsonl is written to 
 file in the same folder, fsynced and renamed over its target, so it is either absent, the old
 version or the complete new one. predictions.jsonl is appended one complete line at a time with
 a flush and fsync after each; a process killed mid-write can leave at most one partial last
-line, which :meth:`PredictionsFile.open` detects and drops.
+line, which :meth:`PredictionsFile.open` detects and drops. A write that fails (disk full,
+read-only folder) raises :class:`OutputError` naming the file; an append that fails is cut back
+to the last complete line first, so the file stays valid.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from ..errors import DatasetError, InputError
+from ..errors import DatasetError, InputError, OutputError
 
 PREDICTIONS = "predictions.jsonl"
 BOP_CSV = "predictions_bop.csv"
@@ -38,19 +40,35 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
+def _cannot_write(path: Path, exc: OSError) -> OutputError:
+    return OutputError(path, f"cannot write: {exc.strerror or exc}")
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a fsynced temporary file renamed over it."""
+    """Write ``data`` to ``path`` through a fsynced temporary file renamed over it.
+
+    Raises
+    ------
+    OutputError
+        The folder cannot be made or written (read-only, a file in the way, disk full); the
+        target is left as it was.
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise _cannot_write(path, exc) from exc
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            raise _cannot_write(path, exc) from exc
         raise
     _fsync_dir(path.parent)
 
@@ -110,7 +128,11 @@ class PredictionsFile:
         self.path = path
         self._order = order
         self._records = kept
-        self._file = open(path, "a", encoding="utf-8")  # noqa: SIM115 (closed by finish)
+        try:
+            # Unbuffered: a failed append leaves nothing queued that a later flush could write.
+            self._file = open(path, "ab", buffering=0)  # noqa: SIM115 (closed by finish)
+        except OSError as exc:
+            raise _cannot_write(path, exc) from exc
 
     @classmethod
     def open(
@@ -134,13 +156,21 @@ class PredictionsFile:
         ------
         InputError
             The file holds frames that are not in the input (another input's predictions).
+        OutputError
+            ``out_dir`` cannot be made or written (a file in the way, read-only, disk full).
         """
-        out_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OutputError(out_dir, f"cannot make the output folder: {exc.strerror or exc}") from exc
         path = out_dir / PREDICTIONS
         order = {key: i for i, key in enumerate(keys)}
         kept: dict[str, dict[str, Any]] = {}
         if path.exists() and not overwrite:
-            records, _ = read_lines(path)
+            try:
+                records, _ = read_lines(path)
+            except OSError as exc:
+                raise OutputError(path, f"cannot read: {exc.strerror or exc}") from exc
             foreign = [r["frame"] for r in records if r["frame"] not in order]
             if foreign:
                 raise InputError(
@@ -159,13 +189,33 @@ class PredictionsFile:
         return frozenset(self._records)
 
     def append(self, record: Mapping[str, Any]) -> None:
-        """Append one frame's line durably (flush + fsync)."""
+        """Append one frame's line durably (fsync).
+
+        Raises
+        ------
+        OutputError
+            The line cannot be written (disk full, say). Whatever part of it reached the file is
+            cut off again first, so the file still ends with a complete line.
+        """
         key = record["frame"]
         if key not in self._order:
             raise InputError("record", f"frame {key!r} is not in the input")
-        self._file.write(dumps_line(record))
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        data = dumps_line(record).encode("utf-8")
+        fd = self._file.fileno()
+        start = None
+        try:
+            start = os.fstat(fd).st_size
+            view = memoryview(data)
+            while view:
+                view = view[self._file.write(view) :]
+            os.fsync(fd)
+        except OSError as exc:
+            try:
+                if start is not None:
+                    os.ftruncate(fd, start)
+            except OSError:
+                pass  # the next run drops a partial last line anyway
+            raise OutputError(self.path, f"cannot append frame {key!r}: {exc.strerror or exc}") from exc
         self._records[key] = dict(record)
 
     def records(self) -> list[dict[str, Any]]:

@@ -16,11 +16,14 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from ..errors import ModelError, TransNetError
+from ..errors import ModelError, OutputError, TransNetError
 from .output import BOP_CSV, BOP_SCENE_IDS, PredictionsFile, atomic_write_bytes, atomic_write_png, bop_csv
 from .progress import Progress
+
+if TYPE_CHECKING:
+    from .ray_engine import RayOptions
 
 VIS_DIR = "vis"
 EXIT_OK, EXIT_FRAMES_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
@@ -45,6 +48,7 @@ class PredictOptions:
     seed: int = 0
     workers: int = 1
     progress: bool = False
+    ray: RayOptions | None = None  # None: the local engine; else Ray (ray_engine.py, docs/SCALING.md)
 
 
 @dataclass
@@ -111,7 +115,8 @@ def make_estimator(opts: PredictOptions, threads: int | None):
 def frame_record(source, estimator, key: str, vis: Path | None) -> dict[str, Any]:
     """The predictions.jsonl line of one frame; a failed frame gives an ``error`` line.
 
-    ModelError is not a frame's fault and propagates.
+    ModelError and OutputError (the vis image cannot be written) are not a frame's fault and
+    propagate: they stop the run.
     """
     t0 = time.perf_counter()
     try:
@@ -122,7 +127,7 @@ def frame_record(source, estimator, key: str, vis: Path | None) -> dict[str, Any
             from ..draw import draw_estimates
 
             atomic_write_png(vis, draw_estimates(frame.rgb, frame.K, result.instances))
-    except ModelError:
+    except (ModelError, OutputError):
         raise
     except (TransNetError, OSError) as exc:
         return {"frame": key, "objects": [], "error": str(exc), "error_type": type(exc).__name__}
@@ -247,7 +252,12 @@ def run_predict(opts: PredictOptions, out_stream=None, err_stream=None) -> int:
     progress = Progress(len(keys), summary.resumed, opts.progress)
     status = EXIT_OK
     with _StopFlag() as stop:
-        records = _parallel(opts, todo, stop) if opts.workers > 1 else _serial(opts, source, todo, stop)
+        if opts.ray is not None:
+            from .ray_engine import ray_records
+
+            records = ray_records(opts, todo, stop)
+        else:
+            records = _parallel(opts, todo, stop) if opts.workers > 1 else _serial(opts, source, todo, stop)
         try:
             for record in records:
                 predictions.append(record)
@@ -264,9 +274,12 @@ def run_predict(opts: PredictOptions, out_stream=None, err_stream=None) -> int:
                     summary.estimated += 1
                     summary.instances += len(record["objects"])
                     summary.skipped += len(record["skipped"])
-        except (ModelError, SetupError) as exc:
+        except (ModelError, SetupError, OutputError) as exc:
             progress.close()
-            predictions.finish()
+            try:
+                predictions.finish()
+            except OutputError:
+                pass  # the first failure is the one reported; the file keeps its complete lines
             print(f"error: {exc}", file=err_stream)
             return EXIT_USAGE
         except KeyboardInterrupt:
@@ -275,13 +288,17 @@ def run_predict(opts: PredictOptions, out_stream=None, err_stream=None) -> int:
             records.close()
         summary.interrupted = stop.set and not (opts.fail_fast and summary.failed)
     progress.close()
-    lines = predictions.finish()
-    if opts.bop:
-        text, scene_ids = bop_csv(lines)
-        atomic_write_bytes(opts.out / BOP_CSV, text.encode("utf-8"))
-        import json
+    try:
+        lines = predictions.finish()
+        if opts.bop:
+            text, scene_ids = bop_csv(lines)
+            atomic_write_bytes(opts.out / BOP_CSV, text.encode("utf-8"))
+            import json
 
-        atomic_write_bytes(opts.out / BOP_SCENE_IDS, (json.dumps(scene_ids, indent=1) + "\n").encode("utf-8"))
+            atomic_write_bytes(opts.out / BOP_SCENE_IDS, (json.dumps(scene_ids, indent=1) + "\n").encode("utf-8"))
+    except OutputError as exc:
+        print(f"error: {exc}", file=err_stream)
+        return EXIT_USAGE
     summary.seconds = time.perf_counter() - start
     print(summary.text(), file=out_stream)
     print(f"wrote {predictions.path}", file=out_stream)

@@ -28,8 +28,9 @@ from typing import Any
 import numpy as np
 
 from .. import imageio
+from ..camera import check_intrinsics
 from ..categories import BY_ID, category_of_object
-from ..errors import DatasetError
+from ..errors import DatasetError, InputError
 from .clearpose import natural_key
 
 COLOR_SUFFIX = "-color.png"
@@ -121,6 +122,11 @@ def parse_intrinsics(value: Any, path: Path) -> np.ndarray:
         raise DatasetError(path, f"expected a finite 3 x 3 matrix, got shape {K.shape}", "K")
     if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0.0, 0.0, 1.0]):
         raise DatasetError(path, f"expected fx > 0, fy > 0 and last row [0, 0, 1], got {K.tolist()}", "K")
+    # The Estimator's own check (singular K, say), here so that the error names the file.
+    try:
+        check_intrinsics(K)
+    except InputError as exc:
+        raise DatasetError(path, f"{exc.problem}: {K.tolist()}", "K") from None
     return K
 
 
