@@ -228,6 +228,18 @@ def test_resume_skips_finished_frames(clearpose, baseline, tmp_path, monkeypatch
     assert len(calls) == 10
 
 
+def test_a_killed_runs_temporaries_are_removed_and_nothing_else(clearpose, tmp_path):
+    out = tmp_path / "out"
+    (out / "vis" / "set1").mkdir(parents=True)
+    stale = [out / ".predictions.jsonl.a1b2c3d4.tmp", out / "vis" / "set1" / ".000001.png.zz_99x0y.tmp"]
+    kept = [out / "notes.tmp", out / "vis" / ".hidden.tmp"]
+    for p in stale + kept:
+        p.write_bytes(b"x")
+    assert main(["predict", str(clearpose / "set1" / "scene1"), "-o", str(out), "--threads", "1", *MODEL_ARGS]) == 0
+    assert not any(p.exists() for p in stale)
+    assert all(p.exists() for p in kept)
+
+
 def test_output_of_another_input_is_refused(clearpose, tmp_path, capsys):
     out = tmp_path / "out"
     (out).mkdir()
@@ -310,8 +322,10 @@ def test_killed_run_leaves_valid_output_and_resumes_to_the_same_file(tmp_path, b
     records, length = read_lines(predictions)
     assert 3 <= len(records) < 14, "the run was not killed mid-run"
     assert [r["frame"] for r in records] == [f"set1/scene1/{i:06d}" for i in range(len(records))]
-    assert not list((out / "vis").rglob("*.png.*"))  # no half-written image under its final name
+    for png in (out / "vis").rglob("*.png"):  # no half-written image under its final name
+        assert cv2.imread(str(png)) is not None, png
     assert main(["predict", str(root), "-o", str(out), "--threads", "1", "--vis", *MODEL_ARGS]) == 0
+    assert not [p for p in out.rglob("*") if p.name.endswith(".tmp")]  # a kill's temporaries are cleaned up
     fresh = tmp_path / "fresh"
     assert main(["predict", str(root), "-o", str(fresh), "--threads", "1", *MODEL_ARGS]) == 0
     assert without_timings(load_jsonl(predictions)) == without_timings(load_jsonl(fresh / "predictions.jsonl"))

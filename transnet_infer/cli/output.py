@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -71,6 +72,25 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
             raise _cannot_write(path, exc) from exc
         raise
     _fsync_dir(path.parent)
+
+
+# The temporary names atomic_write_bytes makes (tempfile.mkstemp: 8 random characters).
+_TEMPORARY = re.compile(r"^\..+\.[A-Za-z0-9_]{8}\.tmp$")
+
+
+def remove_stale_temporaries(out_dir: Path) -> int:
+    """Delete the temporary files that a killed run left under ``out_dir``; returns how many.
+
+    Only names of the form atomic_write_bytes makes are touched. A run owns its output folder,
+    so at start-up no other writer can be holding one of them.
+    """
+    removed = 0
+    for folder, _, files in os.walk(out_dir):
+        for name in files:
+            if _TEMPORARY.match(name):
+                Path(folder, name).unlink(missing_ok=True)
+                removed += 1
+    return removed
 
 
 def atomic_write_png(path: Path, rgb) -> None:
@@ -163,6 +183,7 @@ class PredictionsFile:
             out_dir.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise OutputError(out_dir, f"cannot make the output folder: {exc.strerror or exc}") from exc
+        remove_stale_temporaries(out_dir)
         path = out_dir / PREDICTIONS
         order = {key: i for i, key in enumerate(keys)}
         kept: dict[str, dict[str, Any]] = {}
