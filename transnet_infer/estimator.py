@@ -58,6 +58,9 @@ class Estimator:
         At most this many instances go through a graph in one call; bounds memory for frames
         with many instances. onnxruntime's CPU arena grows with it: about 110 MB at 1, 250 MB
         at 4, 840 MB at 16 for the bundled graphs (docs/RELIABILITY.md).
+    precision : {"fp32", "int8"}
+        "int8" runs stage 1 through the folder's statically quantised ``stage1_int8`` graph
+        (export/quantize.py, docs/PERFORMANCE.md); ModelError if the folder has none.
 
     Notes
     -----
@@ -75,6 +78,7 @@ class Estimator:
         num_points: int | None = None,
         seed: int = 0,
         chunk_size: int = DEFAULT_CHUNK,
+        precision: str = "fp32",
     ):
         for name, value, allow_none in (("num_points", num_points, True), ("chunk_size", chunk_size, False)):
             if (value is None and not allow_none) or (
@@ -83,7 +87,7 @@ class Estimator:
                 raise InputError(name, f"must be a positive integer, got {value!r}")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise InputError("seed", f"must be a non-negative integer, got {seed!r}")
-        self._models = ModelSet(models, providers=providers, threads=threads)
+        self._models = ModelSet(models, providers=providers, threads=threads, precision=precision)
         if self.manifest.point_features != points.POINT_FEATURES:
             raise ModelError(
                 self.model_dir,
@@ -98,6 +102,11 @@ class Estimator:
     def manifest(self) -> Manifest:
         """The manifest of the loaded models."""
         return self._models.manifest
+
+    @property
+    def precision(self) -> str:
+        """"fp32", or "int8" when stage 1 runs the quantised graph."""
+        return self._models.precision
 
     @property
     def providers(self) -> tuple[str, ...]:

@@ -25,7 +25,12 @@ MANIFEST_NAME = "manifest.json"
 FORMAT_VERSION = 1
 METADATA_MANIFEST_KEY = "transnet_infer.manifest"
 METADATA_STAGE_KEY = "transnet_infer.stage"
+METADATA_PRECISION_KEY = "transnet_infer.precision"
 STAGES = ("stage1", "stage2")
+# Optional graph entries: a replacement for one stage, picked by ModelSet(precision=...).
+INT8_ENTRY = "stage1_int8"
+GRAPH_ENTRIES = (*STAGES, INT8_ENTRY)
+PRECISIONS = ("fp32", "int8")
 
 
 @dataclass(frozen=True)
@@ -79,10 +84,11 @@ class Manifest:
     stage2: GraphSpec
     provenance: Mapping[str, Any]
     raw: Mapping[str, Any]
+    stage1_int8: GraphSpec | None = None
 
     def facts(self) -> dict[str, Any]:
         """The manifest without its file entries: what each graph's metadata_props must repeat."""
-        return {k: v for k, v in self.raw.items() if k not in STAGES}
+        return {k: v for k, v in self.raw.items() if k not in GRAPH_ENTRIES}
 
     def category(self, key: int | str) -> Category:
         """Look a category up by id or name; KeyError if the models do not know it."""
@@ -121,6 +127,10 @@ class Manifest:
         if not all(isinstance(f, str) for f in features) or not features:
             raise ModelError(source, "point_features must be a non-empty list of names")
         stages = {s: _parse_graph(get.mapping(s), source, s) for s in STAGES}
+        int8 = _parse_graph(get.mapping(INT8_ENTRY), source, INT8_ENTRY) if INT8_ENTRY in d else None
+        # The int8 graph stands in for stage 1, so it must have stage 1's interface exactly.
+        if int8 is not None and (int8.inputs, int8.outputs) != (stages["stage1"].inputs, stages["stage1"].outputs):
+            raise ModelError(source, f"manifest field '{INT8_ENTRY}' must have the inputs and outputs of 'stage1'")
         return cls(
             format_version=version,
             patch_size=patch,
@@ -136,6 +146,7 @@ class Manifest:
             stage2=stages["stage2"],
             provenance=dict(get.mapping("provenance")),
             raw=json.loads(json.dumps(d)),
+            stage1_int8=int8,
         )
 
 
@@ -316,8 +327,10 @@ def _check_tensors(path: Path, kind: str, actual: Sequence, expected: Mapping[st
 class ModelSet:
     """The two onnxruntime sessions of a model folder, checked against its manifest.
 
-    Sessions are built once and are safe to call from several threads at once (onnxruntime's
-    ``InferenceSession.run`` is thread-safe); this object holds no other mutable state.
+    ``precision="int8"`` runs the folder's optional ``stage1_int8`` graph (export/quantize.py) as
+    stage 1; stage 2 is always the float graph. Sessions are built once and are safe to call from
+    several threads at once (onnxruntime's ``InferenceSession.run`` is thread-safe); this
+    object holds no other mutable state.
     """
 
     def __init__(
@@ -325,11 +338,21 @@ class ModelSet:
         model_dir: str | os.PathLike | None = None,
         providers: Sequence[str] | None = None,
         threads: int | None = None,
+        precision: str = "fp32",
     ):
         import onnxruntime as ort
 
         self.model_dir = Path(model_dir) if model_dir is not None else default_model_dir()
+        if precision not in PRECISIONS:
+            raise ModelError(self.model_dir, f"precision must be one of {PRECISIONS}, got {precision!r}")
         self.manifest = load_manifest(self.model_dir)
+        if precision == "int8" and self.manifest.stage1_int8 is None:
+            raise ModelError(
+                self.model_dir / MANIFEST_NAME,
+                f"precision 'int8' needs a '{INT8_ENTRY}' graph entry, and this manifest has none "
+                "(python -m export.quantize adds one)",
+            )
+        self.precision = precision
         available = ort.get_available_providers()
         requested = list(providers) if providers else ["CPUExecutionProvider"]
         unknown = [p for p in requested if p not in available]
@@ -342,8 +365,9 @@ class ModelSet:
             opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
         self._sessions = {}
-        for stage in STAGES:
-            spec: GraphSpec = getattr(self.manifest, stage)
+        entries = {"stage1": INT8_ENTRY if precision == "int8" else "stage1", "stage2": "stage2"}
+        for stage, entry in entries.items():
+            spec: GraphSpec = getattr(self.manifest, entry)
             path = resolve_inside(self.model_dir, spec.file)
             try:
                 data = path.read_bytes()
@@ -360,10 +384,13 @@ class ModelSet:
             _check_tensors(path, "inputs", sess.get_inputs(), spec.inputs)
             _check_tensors(path, "outputs", sess.get_outputs(), spec.outputs)
             meta = sess.get_modelmeta().custom_metadata_map
-            if meta.get(METADATA_STAGE_KEY) != stage:
+            if meta.get(METADATA_STAGE_KEY) != entry:
                 raise ModelError(
-                    path, f"metadata '{METADATA_STAGE_KEY}' is {meta.get(METADATA_STAGE_KEY)!r}, expected {stage!r}"
+                    path, f"metadata '{METADATA_STAGE_KEY}' is {meta.get(METADATA_STAGE_KEY)!r}, expected {entry!r}"
                 )
+            if entry == INT8_ENTRY and meta.get(METADATA_PRECISION_KEY) != "int8":
+                found = meta.get(METADATA_PRECISION_KEY)
+                raise ModelError(path, f"metadata '{METADATA_PRECISION_KEY}' is {found!r}, expected 'int8'")
             try:
                 facts = json.loads(meta.get(METADATA_MANIFEST_KEY, ""))
             except json.JSONDecodeError as e:

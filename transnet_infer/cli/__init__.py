@@ -59,6 +59,9 @@ def _estimator_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--num-points", type=_positive_int, metavar="N",
                         help="points sampled per instance (default: the manifest's num_points)")
     parser.add_argument("--seed", type=_non_negative_int, default=0, help="seed of the point sampling (default 0)")
+    parser.add_argument("--precision", choices=("fp32", "int8"), default="fp32",
+                        help="int8: run stage 1 through the model folder's quantised stage1_int8 graph "
+                             "(docs/PERFORMANCE.md; default fp32)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -146,7 +149,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return run_predict(PredictOptions(
             input=args.input, out=args.out, vis=args.vis, bop=args.bop, overwrite=args.overwrite,
             fail_fast=args.fail_fast, models=args.models, providers=args.providers, threads=args.threads,
-            num_points=args.num_points, seed=args.seed, workers=args.workers,
+            num_points=args.num_points, seed=args.seed, precision=args.precision, workers=args.workers,
             progress=sys.stdout.isatty() and not args.no_progress, ray=_ray_options(parser, args),
         ))
     if args.command == "eval":

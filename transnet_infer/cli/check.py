@@ -137,7 +137,8 @@ def run_check(args: argparse.Namespace) -> int:
     print(f"checking on {dataset}")
     with tempfile.TemporaryDirectory(prefix="transnet-check-") as tmp:
         opts = PredictOptions(input=dataset, out=Path(tmp), models=args.models, providers=args.providers,
-                              threads=args.threads, num_points=args.num_points, seed=args.seed, overwrite=True)
+                              threads=args.threads, num_points=args.num_points, seed=args.seed,
+                              precision=args.precision, overwrite=True)
         status = run_predict(opts)
         if status not in (EXIT_OK, EXIT_FAILED):
             return EXIT_USAGE if status == EXIT_USAGE else status

@@ -46,6 +46,7 @@ class PredictOptions:
     threads: int | None = None
     num_points: int | None = None
     seed: int = 0
+    precision: str = "fp32"
     workers: int = 1
     progress: bool = False
     ray: RayOptions | None = None  # None: the local engine; else Ray (ray_engine.py, docs/SCALING.md)
@@ -107,7 +108,7 @@ def make_estimator(opts: PredictOptions, threads: int | None):
 
     try:
         return Estimator(opts.models, providers=opts.providers, threads=threads, num_points=opts.num_points,
-                         seed=opts.seed)
+                         seed=opts.seed, precision=opts.precision)
     except TransNetError as exc:
         raise SetupError(str(exc)) from exc
 
