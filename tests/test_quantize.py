@@ -213,3 +213,12 @@ def test_predict_command_takes_precision(folders, tmp_path):
     # No int8 graph: a setup error before any frame runs.
     assert cli_main(["predict", str(EXAMPLE), "-o", str(tmp_path / "b"), "--models", str(fp32), "--precision", "int8",
                      *common]) == 2
+
+
+def test_info_lists_the_int8_graph(folders, capsys):
+    _, int8 = folders
+    assert cli_main(["info", "--json", "--models", str(int8)]) == 0
+    files = json.loads(capsys.readouterr().out)["files"]
+    entries = {f.get("entry"): f for f in files}
+    assert set(entries) == {None, "stage1", "stage2", "stage1_int8"}
+    assert entries["stage1_int8"]["sha256"] == entries["stage1_int8"]["expected"]

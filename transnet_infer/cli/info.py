@@ -26,7 +26,7 @@ def gather(models: Path | None, providers: Sequence[str] | None) -> dict[str, An
     """Everything ``info`` prints, as a dictionary; ``problems`` lists what is wrong."""
     import onnxruntime as ort
 
-    from ..models import MANIFEST_NAME, STAGES, default_model_dir, load_manifest, sha256_file
+    from ..models import GRAPH_ENTRIES, MANIFEST_NAME, default_model_dir, load_manifest, sha256_file
 
     info: dict[str, Any] = {
         "versions": {"transnet-infer": __version__, "python": platform.python_version(), "numpy": _version("numpy"),
@@ -43,10 +43,12 @@ def gather(models: Path | None, providers: Sequence[str] | None) -> dict[str, An
         return info
     files = [{"file": MANIFEST_NAME, "bytes": (folder / MANIFEST_NAME).stat().st_size,
               "sha256": sha256_file(folder / MANIFEST_NAME), "expected": None}]
-    for stage in STAGES:
+    for stage in GRAPH_ENTRIES:
         spec = getattr(manifest, stage)
+        if spec is None:  # the optional int8 graph
+            continue
         path = folder / spec.file
-        entry = {"file": spec.file, "bytes": None, "sha256": None, "expected": spec.sha256}
+        entry = {"entry": stage, "file": spec.file, "bytes": None, "sha256": None, "expected": spec.sha256}
         if path.is_file():
             entry["bytes"], entry["sha256"] = path.stat().st_size, sha256_file(path)
             if entry["sha256"] != spec.sha256:
