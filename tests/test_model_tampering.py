@@ -16,23 +16,15 @@ from pathlib import Path
 
 import onnx
 import pytest
+from modelfolders import copy_models, edit_manifest
 
 from transnet_infer import Estimator, ModelError
-from transnet_infer.models import METADATA_MANIFEST_KEY, METADATA_STAGE_KEY, default_model_dir, sha256_file
+from transnet_infer.models import METADATA_MANIFEST_KEY, METADATA_STAGE_KEY, sha256_file
 
 
 @pytest.fixture()
 def models(tmp_path) -> Path:
-    dst = tmp_path / "models"
-    shutil.copytree(default_model_dir(), dst)
-    return dst
-
-
-def edit_manifest(folder: Path, edit) -> None:
-    path = folder / "manifest.json"
-    d = json.loads(path.read_text())
-    edit(d)
-    path.write_text(json.dumps(d))
+    return copy_models(tmp_path / "models")
 
 
 def rehash(folder: Path) -> None:

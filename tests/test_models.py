@@ -1,28 +1,19 @@
 """Model folders: a manifest or graph that does not match is refused, naming the file."""
 
-import json
 import os
 import shutil
 from pathlib import Path
 
 import pytest
+from modelfolders import copy_models, edit_manifest
 
 from transnet_infer.errors import ModelError
-from transnet_infer.models import ModelSet, default_model_dir, load_manifest, sha256_file
+from transnet_infer.models import ModelSet, load_manifest, sha256_file
 
 
 @pytest.fixture()
 def model_copy(tmp_path) -> Path:
-    dst = tmp_path / "models"
-    shutil.copytree(default_model_dir(), dst)
-    return dst
-
-
-def _edit_manifest(folder: Path, edit) -> None:
-    path = folder / "manifest.json"
-    d = json.loads(path.read_text())
-    edit(d)
-    path.write_text(json.dumps(d))
+    return copy_models(tmp_path / "models")
 
 
 def test_bundled_models_load_and_match_their_manifest():
@@ -49,14 +40,14 @@ def test_hash_mismatch_is_refused(model_copy):
 def test_truncated_graph_with_matching_hash_is_refused(model_copy):
     path = model_copy / "stage1.onnx"
     path.write_bytes(path.read_bytes()[:1000])
-    _edit_manifest(model_copy, lambda d: d["stage1"].update(sha256=sha256_file(path)))
+    edit_manifest(model_copy, lambda d: d["stage1"].update(sha256=sha256_file(path)))
     with pytest.raises(ModelError, match="stage1.onnx.*cannot load"):
         ModelSet(model_copy)
 
 
 @pytest.mark.parametrize("field", ["patch_size", "categories", "depth_norm", "stage1", "provenance", "rgb_std"])
 def test_missing_field_is_named(model_copy, field):
-    _edit_manifest(model_copy, lambda d: d.pop(field))
+    edit_manifest(model_copy, lambda d: d.pop(field))
     with pytest.raises(ModelError, match=f"manifest.json.*'{field}' is missing"):
         load_manifest(model_copy)
 
@@ -73,7 +64,7 @@ def test_missing_field_is_named(model_copy, field):
     ],
 )
 def test_wrong_field_is_named(model_copy, edit, message):
-    _edit_manifest(model_copy, edit)
+    edit_manifest(model_copy, edit)
     with pytest.raises(ModelError, match=message):
         load_manifest(model_copy)
 
@@ -100,7 +91,7 @@ def test_files_outside_the_folder_are_refused(model_copy, tmp_path, kind):
     else:
         os.symlink(outside, model_copy / "link.onnx")
         name = "link.onnx"
-    _edit_manifest(model_copy, lambda d: d["stage1"].update(file=name))
+    edit_manifest(model_copy, lambda d: d["stage1"].update(file=name))
     with pytest.raises(ModelError, match="outside the model folder|absolute path"):
         ModelSet(model_copy)
 
@@ -109,19 +100,19 @@ def test_graph_names_must_match_manifest(model_copy):
     def rename(d):
         d["stage2"]["inputs"]["pts"] = d["stage2"]["inputs"].pop("points")
 
-    _edit_manifest(model_copy, rename)
+    edit_manifest(model_copy, rename)
     with pytest.raises(ModelError, match="stage2.onnx.*inputs"):
         ModelSet(model_copy)
 
 
 def test_graph_shapes_must_match_manifest(model_copy):
-    _edit_manifest(model_copy, lambda d: d["stage1"]["inputs"].update(rgb=[-1, 3, 64, 64]))
+    edit_manifest(model_copy, lambda d: d["stage1"]["inputs"].update(rgb=[-1, 3, 64, 64]))
     with pytest.raises(ModelError, match="stage1.onnx.*'rgb' has shape"):
         ModelSet(model_copy)
 
 
 def test_metadata_must_agree_with_manifest(model_copy):
-    _edit_manifest(model_copy, lambda d: d.update(num_points=d["num_points"] + 1))
+    edit_manifest(model_copy, lambda d: d.update(num_points=d["num_points"] + 1))
     with pytest.raises(ModelError, match="stage1.onnx.*metadata disagrees.*num_points"):
         ModelSet(model_copy)
 
