@@ -75,23 +75,16 @@ def draw_estimates(
 
 
 def _legend(img: np.ndarray, names: list[str], ids: dict[str, int]) -> None:
-    scale = max(0.35, img.shape[0] / 1200)
-    pad = max(2, int(round(8 * scale)))
-    height = int(round(22 * scale)) + pad
+    scale = max(0.4, img.shape[0] / 1000)
+    pad = max(3, int(round(6 * scale)))
+    height = int(round(24 * scale))
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    width = max(cv2.getTextSize(n, font, scale, 1)[0][0] for n in names) + height + 3 * pad
+    # A darkened panel keeps the legend readable over any background.
+    panel = img[: pad + len(names) * height + pad, : width]
+    panel[:] = (panel.astype(np.float32) * 0.35).astype(np.uint8)
     for i, name in enumerate(names):
         y = pad + i * height
         colour = CATEGORY_COLOURS.get(ids.get(name, 0), (255, 255, 255))
-        cv2.rectangle(img, (pad, y), (pad + height - pad, y + height - pad), colour, -1)
-        cv2.putText(
-            img,
-            name,
-            (pad + height, y + height - pad),
-            cv2.FONT_HERSHEY_SIMPLEX,
-            scale,
-            (255, 255, 255),
-            2,
-            cv2.LINE_AA,
-        )
-        cv2.putText(
-            img, name, (pad + height, y + height - pad), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 1, cv2.LINE_AA
-        )
+        cv2.rectangle(img, (pad, y + 2), (pad + height - 4, y + height - 2), colour, -1)
+        cv2.putText(img, name, (2 * pad + height - 4, y + height - 6), font, scale, (255, 255, 255), 1, cv2.LINE_AA)
