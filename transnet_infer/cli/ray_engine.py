@@ -19,8 +19,10 @@ import logging
 import math
 import os
 import shutil
+import signal
 import sys
 import tempfile
+import threading
 import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -154,6 +156,19 @@ def _environment(values: dict[str, str]) -> Iterator[None]:
 
 
 @contextlib.contextmanager
+def _sigint_ignored() -> Iterator[None]:
+    """SIGINT ignored inside the block (children started there inherit it); main thread only."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+@contextlib.contextmanager
 def ray_session(opts: RayOptions) -> Iterator[Any]:
     """The ``ray`` module with a session open for the run: the caller's, a joined cluster, or a local runtime.
 
@@ -189,9 +204,12 @@ def ray_session(opts: RayOptions) -> Iterator[Any]:
         logging.getLogger("ray.data").setLevel(logging.WARNING)
         temp_dir = runtime_dir()
         try:
-            # address="local": a new runtime even where RAY_ADDRESS names a cluster.
-            ray.init(address="local", num_cpus=opts.num_cpus or local_cpus(), include_dashboard=False,
-                     _temp_dir=temp_dir, logging_level=logging.WARNING)
+            # address="local": a new runtime even where RAY_ADDRESS names a cluster. Its processes
+            # start with SIGINT ignored: a terminal's Ctrl-C reaches the whole process group, and
+            # the runtime must outlive it while the driver finishes the frames in flight.
+            with _sigint_ignored():
+                ray.init(address="local", num_cpus=opts.num_cpus or local_cpus(), include_dashboard=False,
+                         _temp_dir=temp_dir, logging_level=logging.WARNING)
             try:
                 yield ray
             finally:
