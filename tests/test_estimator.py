@@ -149,3 +149,92 @@ def test_chunking_gives_the_same_answer(frame):
     b = Estimator(chunk_size=16).estimate(rgb, depth, K, label, cats)
     for x, y in zip(a.instances, b.instances, strict=True):
         assert np.allclose(x.R, y.R, atol=1e-5) and np.allclose(x.t, y.t, atol=1e-6)
+
+
+def _recording(est, monkeypatch) -> list[tuple[str, dict]]:
+    calls = []
+    run = est._models.run
+
+    def record(stage, feeds, chunk):
+        calls.append((stage, {k: np.array(v) for k, v in feeds.items()}))
+        return run(stage, feeds, chunk)
+
+    monkeypatch.setattr(est._models, "run", record)
+    return calls
+
+
+def test_given_maps_replace_stage_one(frame, monkeypatch):
+    """Both maps given: stage 1 is not run and the points carry exactly the given depth and normals."""
+    est = Estimator()
+    rgb, depth, label = frame
+    z0, n0 = 0.9, np.array([0.6, 0.0, -0.8], np.float32)
+    given_depth = np.full((H, W), z0, np.float32)
+    given_depth[:, :5] = np.nan  # invalid values are allowed, not sampled
+    normals = np.broadcast_to(n0, (H, W, 3)).copy()
+    calls = _recording(est, monkeypatch)
+    r = est.estimate(rgb, depth, K, label, {3: "water_cup"}, completed_depth=given_depth, normals=normals)
+    assert [stage for stage, _ in calls] == ["stage2"]
+    pts = calls[0][1]["points"][0]
+    assert np.allclose(pts[:, 3], z0) and np.allclose(pts[:, 4:7], n0, atol=1e-6)  # n0 faces the camera
+    _check_instance(r.instances[0])
+
+
+def test_one_given_map_keeps_the_other_from_stage_one(est, frame, monkeypatch):
+    rgb, depth, label = frame
+    calls = _recording(est, monkeypatch)
+    normals = np.zeros((H, W, 3), np.float32)
+    normals[..., 2] = -1.0
+    est.estimate(rgb, depth, K, label, {3: "water_cup"}, normals=normals)
+    assert [stage for stage, _ in calls] == ["stage1", "stage2"]
+    pts = calls[1][1]["points"][0]
+    assert np.allclose(pts[:, 4:7], [0, 0, -1])
+    inside = label == 3
+    assert not np.allclose(pts[:, 3], pts[0, 3])  # the completed depth varies; a given constant would not
+    assert np.all(pts[:, 3] > 0) and inside.any()
+
+
+def test_given_maps_with_no_valid_pixel_skip_the_instance(est, frame):
+    rgb, depth, label = frame
+    normals = np.zeros((H, W, 3), np.float32)  # unannotated everywhere
+    r = est.estimate(rgb, depth, K, label, {3: "water_cup", 7: "container"}, normals=normals)
+    assert r.instances == () and {s.object_id for s in r.skipped} == {3, 7}
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "argument"),
+    [
+        ({"completed_depth": np.ones((H, W - 1), np.float32)}, "completed_depth"),
+        ({"completed_depth": np.zeros((H, W), np.float32)}, "completed_depth"),
+        ({"completed_depth": np.ones((H, W), np.uint16)}, "completed_depth"),
+        ({"normals": np.ones((H, W), np.float32)}, "normals"),
+        ({"normals": np.ones((H, W, 3), np.int32)}, "normals"),
+        ({"normals": [[0, 0, 1]]}, "normals"),
+    ],
+)
+def test_bad_given_maps_name_the_argument(est, frame, kwargs, argument):
+    rgb, depth, label = frame
+    with pytest.raises(InputError) as info:
+        est.estimate(rgb, depth, K, label, {3: "water_cup"}, **kwargs)
+    assert info.value.argument == argument, str(info.value)
+
+
+def test_stage1_patches_are_what_stage_two_samples(frame, monkeypatch):
+    est = Estimator()
+    rgb, depth, label = frame
+    patches, skipped = est.stage1(rgb, depth, label, {3: "water_cup", 7: "container", 9: "bowl"})
+    assert [p.object_id for p in patches] == [3, 7] and [s.object_id for s in skipped] == [9]
+    p = est.manifest.patch_size
+    for patch in patches:
+        assert patch.mask.shape == patch.raw_depth.shape == patch.completed_depth.shape == (p, p)
+        assert patch.normals.shape == (p, p, 3) and not patch.normals.flags.writeable
+        assert np.allclose(np.linalg.norm(patch.normals, axis=-1), 1.0, atol=1e-4)
+        assert np.all(patch.completed_depth[patch.mask] > 0)
+        # The mask patch covers the instance: its pixel count scales with the crop's zoom.
+        covered = patch.mask.sum() * patch.box.scale**2
+        assert abs(covered - (label == patch.object_id).sum()) < 0.1 * covered
+    assert np.all(patches[0].raw_depth[patches[0].mask] == 0)  # the glass returned no depth
+    calls = _recording(est, monkeypatch)
+    est.estimate(rgb, depth, K, label, {3: "water_cup", 7: "container"})
+    sampled = calls[1][1]["points"]
+    for i, patch in enumerate(patches):
+        assert np.isin(sampled[i, :, 3], patch.completed_depth[patch.mask]).all()

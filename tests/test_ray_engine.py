@@ -295,8 +295,8 @@ def test_command_line_local_runtime_ctrl_c_then_resume(ray_runtime, many_frames,
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and (not predictions.exists() or predictions.read_text().count("\n") < 2):
         time.sleep(0.02)
-    # The driver's SIGINT (a terminal's Ctrl-C also reaches the runtime's processes: docs/SCALING.md).
-    os.kill(proc.pid, signal.SIGINT)
+    # A terminal's Ctrl-C: SIGINT to the whole process group (the driver and the runtime it started).
+    os.killpg(proc.pid, signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 130, stderr
     assert "not run (interrupted)" in stdout

@@ -7,12 +7,13 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import cv2
 import numpy as np
 
 from . import camera, crop, normalize, points, rotation
 from .errors import InputError, ModelError
 from .models import Category, Manifest, ModelSet
-from .results import FrameEstimate, InstanceEstimate, SkippedInstance
+from .results import FrameEstimate, InstanceEstimate, InstancePatches, SkippedInstance
 
 # A predicted extent below this is clamped: a box must have a volume, and no object of the six
 # categories is thinner than a millimetre.
@@ -35,6 +36,8 @@ class _Request:
     rgb: np.ndarray
     depth: np.ndarray
     mask: np.ndarray
+    given_depth: np.ndarray | None = None
+    given_normals: np.ndarray | None = None
 
 
 class Estimator:
@@ -128,6 +131,8 @@ class Estimator:
         *,
         depth_unit: float | None = None,
         scores: Mapping[int, float] | Sequence[float] | None = None,
+        completed_depth: np.ndarray | None = None,
+        normals: np.ndarray | None = None,
     ) -> FrameEstimate:
         """Estimate pose and size of every requested instance in one frame.
 
@@ -152,6 +157,14 @@ class Estimator:
             Metres per raw depth unit (0.001 for millimetre PNGs).
         scores : mapping or sequence, optional
             Detection scores of the masks, copied to the results (default 1.0).
+        completed_depth : (H, W) float array, optional
+            Depth in metres that replaces stage 1's completed depth (a better sensor, another
+            completion network, or ground truth as in the paper's Table 6); 0, NaN, inf and
+            negative values are invalid and sampled nowhere.
+        normals : (H, W, 3) float array, optional
+            Unit surface normals in the camera frame that replace stage 1's; pixels whose
+            vector is not unit length within 10 % (e.g. the 0 of an unannotated pixel) are
+            sampled nowhere. With both maps given, stage 1 does not run.
 
         Returns
         -------
@@ -168,14 +181,15 @@ class Estimator:
         shape = rgb.shape[:2]
         depth_m = _check_depth(depth, shape, depth_unit)
         K = camera.check_intrinsics(K)
-        m = self.manifest
+        given_depth = None
+        if completed_depth is not None:
+            if isinstance(completed_depth, np.ndarray) and not np.issubdtype(completed_depth.dtype, np.floating):
+                raise InputError("completed_depth", f"must be float metres, got dtype {completed_depth.dtype}")
+            given_depth = _check_depth(completed_depth, shape, None, "completed_depth")
+        given_normals = None if normals is None else _check_normals(normals, shape)
         timings: dict[str, float] = {}
-
-        def cropped(object_id: int, mask: np.ndarray, category: Category, score: float) -> _Request:
-            box = crop.box_from_mask(mask, m.crop_scale, m.min_crop_px, m.patch_size)
-            return _Request(object_id, category, score, box, *crop.crop_instance(rgb, depth_m, mask, box))
-
         t0 = time.perf_counter()
+        cropped = _cropper(self.manifest, rgb, depth_m, given_depth, given_normals)
         requests, skipped = self._requests(masks, categories, scores, shape, cropped)
         timings["crop"] = time.perf_counter() - t0
 
@@ -188,10 +202,64 @@ class Estimator:
         estimates.sort(key=lambda e: order[e.object_id])
         return FrameEstimate(tuple(estimates), tuple(skipped), timings)
 
+    def stage1(
+        self,
+        rgb: np.ndarray,
+        depth: np.ndarray,
+        masks: np.ndarray,
+        categories: Mapping[int, str | int] | Sequence[str | int],
+        *,
+        depth_unit: float | None = None,
+    ) -> tuple[tuple[InstancePatches, ...], tuple[SkippedInstance, ...]]:
+        """Stage 1 alone: each instance's patches with the completed depth and the normals.
+
+        The arguments are those of :meth:`estimate` (no intrinsics: stage 1 does not use them).
+        Use it to inspect or evaluate depth completion and normal estimation (Tables 4 and 5 of
+        the paper: docs/RESULTS.md).
+
+        Returns
+        -------
+        patches : tuple of InstancePatches
+            In input order.
+        skipped : tuple of SkippedInstance
+            Instances with an empty mask.
+
+        Raises
+        ------
+        InputError
+            Any argument that is unusable; the message names it.
+        """
+        rgb = _check_rgb(rgb)
+        shape = rgb.shape[:2]
+        depth_m = _check_depth(depth, shape, depth_unit)
+        requests, skipped = self._requests(masks, categories, None, shape, _cropper(self.manifest, rgb, depth_m))
+        if not requests:
+            return (), tuple(skipped)
+        depth_c, normals = self._stage1(requests, depth_m)
+        patches = tuple(
+            InstancePatches.make(r.object_id, r.category.name, r.box, r.mask, r.depth, depth_c[i], normals[i])
+            for i, r in enumerate(requests)
+        )
+        return patches, tuple(skipped)
+
     def _run(self, requests: list[_Request], depth_m, K, timings):
+        t0 = time.perf_counter()
+        if requests[0].given_depth is not None and requests[0].given_normals is not None:
+            depth_c = np.stack([r.given_depth for r in requests])
+            normals = np.stack([r.given_normals for r in requests])
+        else:
+            depth_c, normals = self._stage1(requests, depth_m)
+            if requests[0].given_depth is not None:
+                depth_c = np.stack([r.given_depth for r in requests])
+            if requests[0].given_normals is not None:
+                normals = np.stack([r.given_normals for r in requests])
+        timings["stage1"] = time.perf_counter() - t0
+        return self._stage2(requests, depth_c, normals, K, timings)
+
+    def _stage1(self, requests: list[_Request], depth_m) -> tuple[np.ndarray, np.ndarray]:
+        """Completed depth (n, P, P) metres and normals (n, P, P, 3) of the requests' patches."""
         m = self.manifest
         dn = m.depth_norm
-        t0 = time.perf_counter()
         depth_p = np.stack([r.depth for r in requests])
         fallback = None
         # The frame's median depth stands in for patches without a valid depth. Only computed when one
@@ -210,17 +278,21 @@ class Estimator:
         feeds = {"rgb": rgb_n, "depth": d_norm[:, None]}
         out1 = self._models.run("stage1", feeds, self.chunk_size)
         depth_c = normalize.denormalize_depth(out1["depth_out"][:, 0], lo, hi)
-        normals = np.transpose(out1["normals"], (0, 2, 3, 1))
-        timings["stage1"] = time.perf_counter() - t0
+        return depth_c, np.transpose(out1["normals"], (0, 2, 3, 1))
 
+    def _stage2(self, requests: list[_Request], depth_c, normals, K, timings):
+        m = self.manifest
         t0 = time.perf_counter()
         keep, feats, xyzs, priors, skipped = [], [], [], [], []
         n_cat = len(m.categories)
         for i, r in enumerate(requests):
             ok = r.mask & (depth_c[i] > 0) & np.isfinite(depth_c[i]) & np.isfinite(normals[i]).all(axis=-1)
+            if r.given_normals is not None:
+                ok &= np.abs(np.linalg.norm(normals[i], axis=-1) - 1.0) < 0.1
             if not ok.any():
                 skipped.append(
-                    SkippedInstance(r.object_id, r.category.name, "no pixel of the mask has a positive completed depth")
+                    SkippedInstance(r.object_id, r.category.name,
+                                    "no pixel of the mask has a positive completed depth and a finite unit normal")
                 )
                 continue
             idx = points.sample_indices(ok, self.num_points, self.seed, r.object_id)
@@ -335,6 +407,21 @@ class Estimator:
         return requests, skipped
 
 
+def _cropper(m: Manifest, rgb: np.ndarray, depth_m: np.ndarray, given_depth: np.ndarray | None = None,
+             given_normals: np.ndarray | None = None):
+    """``cropped(key, mask, category, score)``: the request of one instance, its patches cut from the frame."""
+
+    def cropped(object_id: int, mask: np.ndarray, category: Category, score: float) -> _Request:
+        box = crop.box_from_mask(mask, m.crop_scale, m.min_crop_px, m.patch_size)
+        return _Request(
+            object_id, category, score, box, *crop.crop_instance(rgb, depth_m, mask, box),
+            None if given_depth is None else crop.crop_patch(given_depth, box, cv2.INTER_NEAREST),
+            None if given_normals is None else crop.crop_patch(given_normals, box, cv2.INTER_NEAREST),
+        )
+
+    return cropped
+
+
 def _score(scores, key, argument: str) -> float:
     if scores is None:
         return 1.0
@@ -361,12 +448,12 @@ def _check_rgb(rgb: Any) -> np.ndarray:
     return np.ascontiguousarray(rgb)
 
 
-def _check_depth(depth: Any, shape: tuple[int, int], depth_unit: float | None) -> np.ndarray:
-    """Depth in metres, float32, 0 wherever the input is invalid."""
+def _check_depth(depth: Any, shape: tuple[int, int], depth_unit: float | None, name: str = "depth") -> np.ndarray:
+    """Depth in metres, float32, 0 wherever the input is invalid; errors name the argument ``name``."""
     if not isinstance(depth, np.ndarray):
-        raise InputError("depth", f"must be a numpy array, got {type(depth).__name__}")
+        raise InputError(name, f"must be a numpy array, got {type(depth).__name__}")
     if depth.shape != shape:
-        raise InputError("depth", f"has shape {depth.shape}, the colour image is {shape}")
+        raise InputError(name, f"has shape {depth.shape}, the colour image is {shape}")
     if depth_unit is not None and (
         isinstance(depth_unit, bool)
         or not isinstance(depth_unit, (int, float, np.number))
@@ -381,7 +468,7 @@ def _check_depth(depth: Any, shape: tuple[int, int], depth_unit: float | None) -
     if not (np.issubdtype(depth.dtype, np.floating) or np.issubdtype(depth.dtype, np.integer)) or (
         depth.dtype == np.bool_
     ):
-        raise InputError("depth", f"must be a float (metres) or integer (raw units) array, got dtype {depth.dtype}")
+        raise InputError(name, f"must be a float (metres) or integer (raw units) array, got dtype {depth.dtype}")
     # In place on one float64 copy: an 8K frame's depth is 265 MB in float64, so temporaries count.
     d = depth.astype(np.float64)
     if depth_unit is not None:
@@ -392,5 +479,18 @@ def _check_depth(depth: Any, shape: tuple[int, int], depth_unit: float | None) -
     # A depth beyond float32 becomes inf: invalid like any other.
     metres[~np.isfinite(metres)] = 0.0
     if not metres.any():
-        raise InputError("depth", "has no valid pixel (all zero, NaN, inf or negative)")
+        raise InputError(name, "has no valid pixel (all zero, NaN, inf or negative)")
     return metres
+
+
+def _check_normals(normals: Any, shape: tuple[int, int]) -> np.ndarray:
+    """Normals (H, W, 3) float32; non-finite vectors become 0 (sampled nowhere)."""
+    if not isinstance(normals, np.ndarray):
+        raise InputError("normals", f"must be a numpy array, got {type(normals).__name__}")
+    if normals.shape != (*shape, 3):
+        raise InputError("normals", f"has shape {normals.shape}, expected {(*shape, 3)} for the colour image")
+    if not np.issubdtype(normals.dtype, np.floating):
+        raise InputError("normals", f"must be a float array of unit vectors, got dtype {normals.dtype}")
+    n = normals.astype(np.float32)
+    n[~np.isfinite(n).all(axis=-1)] = 0.0
+    return n

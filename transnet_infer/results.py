@@ -153,3 +153,44 @@ class FrameEstimate:
         d["objects"] = [i.to_dict() for i in self.instances]
         d["skipped"] = [s.to_dict() for s in self.skipped]
         return d
+
+
+@dataclass(frozen=True)
+class InstancePatches:
+    """Stage 1 of one instance: its crop and the networks' completed depth and normals.
+
+    All arrays are (P, P[, 3]) patches of the square ``box`` (``crop.CropBox``), read-only.
+
+    Attributes
+    ----------
+    object_id : int
+    category : str
+    box : CropBox
+        The square of the image the patches sample (``box.to_image`` maps patch pixels back).
+    mask : bool array
+    raw_depth : float32 array
+        The sensor depth, metres, 0 where invalid.
+    completed_depth : float32 array
+        Metres.
+    normals : float32 array
+        Unit normals, camera frame (not yet flipped toward the camera).
+    """
+
+    object_id: int
+    category: str
+    box: Any
+    mask: np.ndarray
+    raw_depth: np.ndarray
+    completed_depth: np.ndarray
+    normals: np.ndarray
+
+    @classmethod
+    def make(cls, object_id: int, category: str, box: Any, mask, raw_depth, completed_depth,
+             normals) -> InstancePatches:
+        def frozen(a: np.ndarray) -> np.ndarray:
+            a = np.array(a)
+            a.setflags(write=False)
+            return a
+
+        return cls(int(object_id), category, box, frozen(mask), frozen(raw_depth), frozen(completed_depth),
+                   frozen(normals))

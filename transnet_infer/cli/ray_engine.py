@@ -23,6 +23,7 @@ import signal
 import sys
 import tempfile
 import threading
+import time
 import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -37,6 +38,8 @@ DEFAULT_BATCH_SIZE = 4
 # Retries of a batch whose actor died (killed, out of memory, node lost). Finite, so that a
 # frame that crashes its process every time ends the run instead of looping for ever.
 TASK_RETRIES = 3
+# How long a run stopped early waits for Ray Data's threads before closing the session.
+SHUTDOWN_WAIT_S = 30.0
 
 
 @dataclass(frozen=True)
@@ -261,6 +264,18 @@ def _worker_options(opts: PredictOptions) -> PredictOptions:
                                models=opts.models.resolve() if opts.models is not None else None, ray=None)
 
 
+def _join_threads_since(before: set[threading.Thread], timeout: float) -> None:
+    """Wait (at most ``timeout`` s in all) for the threads started since ``before`` to end.
+
+    Closing a Ray Data iterator early leaves its feeder thread shutting the executor down; if
+    ``ray.shutdown()`` runs first, that thread's next call into the core worker makes Ray end
+    the whole process with status 1 (seen after Ctrl-C with a local runtime).
+    """
+    deadline = time.monotonic() + timeout
+    for thread in set(threading.enumerate()) - before:
+        thread.join(max(0.0, deadline - time.monotonic()))
+
+
 def ray_records(opts: PredictOptions, keys: Sequence[str], stop) -> Iterator[dict[str, Any]]:
     """The predictions.jsonl records of frames ``keys``, estimated on Ray, yielded in input order.
 
@@ -303,6 +318,7 @@ def ray_records(opts: PredictOptions, keys: Sequence[str], stop) -> Iterator[dic
                 max_restarts=-1, max_task_retries=TASK_RETRIES,
             )
         expected = iter(keys)
+        threads_before = set(threading.enumerate())
         rows = iter(dataset.iter_rows())
         try:
             for row in rows:
@@ -318,6 +334,7 @@ def ray_records(opts: PredictOptions, keys: Sequence[str], stop) -> Iterator[dic
             raise SetupError(f"the Ray run failed: {exc}") from exc
         finally:
             rows.close()  # a run stopped early (--fail-fast, Ctrl-C) stops its actors now, not when collected
+            _join_threads_since(threads_before, SHUTDOWN_WAIT_S)
         missing = next(expected, None)
         if missing is not None:
             raise SetupError(f"Ray returned no line for frame {missing!r}")
