@@ -547,3 +547,36 @@ def test_format_pixel_metrics():
     assert "RMSE (m)" in text and "| 0.1000 |" in text and "normals" not in text
     with pytest.raises(InputError):
         format_pixel_metrics()
+
+
+def test_accumulator_states_merge_to_the_pooled_metrics():
+    """Per-frame states, serialised and merged, give the metrics computed over all pixels at once (float64)."""
+    rng = np.random.default_rng(11)
+    frames = []
+    for _ in range(4):
+        gt = rng.uniform(0.4, 1.5, (6, 7))
+        pred = gt * rng.uniform(0.85, 1.15, gt.shape)
+        mask = rng.random(gt.shape) < 0.6
+        n_gt = rng.normal(size=(6, 7, 3))
+        n_pred = n_gt + rng.normal(scale=0.3, size=n_gt.shape)
+        frames.append((pred, gt, mask, n_pred, n_gt))
+    depth, normals = DepthAccumulator(), NormalAccumulator()
+    for pred, gt, mask, n_pred, n_gt in frames:
+        d, n = DepthAccumulator(), NormalAccumulator()
+        d.add(pred, gt, mask)
+        n.add(n_pred, n_gt, mask)
+        depth.merge(DepthAccumulator.from_state(json.loads(json.dumps(d.state()))))
+        normals.merge(NormalAccumulator.from_state(json.loads(json.dumps(n.state()))))
+    p = np.concatenate([f[0][f[2]] for f in frames])
+    g = np.concatenate([f[1][f[2]] for f in frames])
+    r = depth.result()
+    assert r.n_pixels == p.size
+    assert r.mae_m == pytest.approx(np.mean(np.abs(p - g)))
+    assert r.rmse_m == pytest.approx(np.sqrt(np.mean((p - g) ** 2)))
+    assert r.delta_110 == pytest.approx(100 * np.mean(np.maximum(p / g, g / p) < 1.10))
+    a = np.concatenate([f[3][f[2]] for f in frames])
+    b = np.concatenate([f[4][f[2]] for f in frames])
+    cos = np.sum(a * b, axis=1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
+    theta = np.arccos(np.clip(cos, -1, 1))
+    assert normals.result().mae_rad == pytest.approx(theta.mean())
+    assert normals.result().under_22_5 == pytest.approx(100 * np.mean(theta < np.radians(22.5)))

@@ -28,6 +28,7 @@ from export.train.data import (
 )
 from export.train.loop import Budget, read_log
 from transnet_infer.categories import CATEGORIES
+from transnet_infer.cli.evaluate import CURVES
 from transnet_infer.crop import box_from_mask, crop_instance
 from transnet_infer.datasets import ClearPoseDataset, category_mean_sizes
 from transnet_infer.errors import InputError
@@ -341,5 +342,21 @@ def test_recipe_all_steps_on_the_tiny_set(tiny, tmp_path):
     assert [x["frame"] for x in lines] == test_frames
     metrics = json.loads((run / "eval_no_normals" / "metrics.json").read_text())
     assert set(metrics["mean"]) >= {"3D25", "5deg5cm"}
+    assert not (run / "report").exists()  # a variant's run leaves the report to the full one
+    assert train_main(["all", "--run-dir", str(run), "--features", "full"]) == 0
+    report = json.loads((run / "report" / "report.json").read_text())
+    assert set(report["poses"]) == {"full:EST/EST", "full:GT/GT", "full:GT/EST", "full:EST/GT", "no_normals:EST/EST"}
+    # The report's TransNet row and the eval step agree: two paths over the same frames.
+    full_eval = json.loads((run / "eval" / "metrics.json").read_text())
+    assert report["poses"]["full:EST/EST"]["mean"] == pytest.approx(full_eval["mean"], nan_ok=True)
+    assert report["poses"]["no_normals:EST/EST"]["mean"] == pytest.approx(metrics["mean"], nan_ok=True)
+    pixels = report["pixels"]
+    assert pixels["depth_raw"]["n_pixels"] == pixels["depth_completed"]["n_pixels"] > 0
+    tables = (run / "report" / "tables.md").read_text()
+    assert "Table 3" in tables and "Table 6" in tables and "Table 1" not in tables  # no depth-only models
+    assert sorted(p.name for p in (run / "report" / "plots").iterdir()) == sorted(c[3] for c in CURVES)
+    frames = (run / "report" / "frames.jsonl").read_text()
+    assert train_main(["report", "--run-dir", str(run)]) == 0  # resumes: nothing to redo
+    assert (run / "report" / "frames.jsonl").read_text() == frames
     depth_log = read_log(run / "depth" / "log.jsonl")
     assert [r["step"] for r in depth_log] == list(range(1, len(depth_log) + 1))

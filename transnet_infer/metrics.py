@@ -731,6 +731,26 @@ class DepthAccumulator:
         for i, thr in enumerate(self.DELTAS):
             self._delta[i] += int(np.count_nonzero(ratio < thr))
 
+    def merge(self, other: DepthAccumulator) -> None:
+        """Add the pixels pooled by ``other`` (e.g. one frame's, or another worker's)."""
+        self._n += other._n
+        self._sq += other._sq
+        self._abs += other._abs
+        self._rel += other._rel
+        self._delta = [a + b for a, b in zip(self._delta, other._delta, strict=True)]
+
+    def state(self) -> dict[str, Any]:
+        """The pooled sums, JSON-ready; ``from_state`` restores them (resumable evaluations)."""
+        return {"n": self._n, "sq": self._sq, "abs": self._abs, "rel": self._rel, "delta": list(self._delta)}
+
+    @classmethod
+    def from_state(cls, state: Mapping[str, Any]) -> DepthAccumulator:
+        acc = cls()
+        acc._n, acc._sq, acc._abs, acc._rel = int(state["n"]), float(state["sq"]), float(state["abs"]), float(
+            state["rel"])
+        acc._delta = [int(v) for v in state["delta"]]
+        return acc
+
     def result(self) -> DepthMetrics:
         if self._n == 0:
             nan = math.nan
@@ -799,6 +819,24 @@ class NormalAccumulator:
         for i, thr in enumerate(self.THRESHOLDS_DEG):
             self._under[i] += int(np.count_nonzero(theta < math.radians(thr)))
 
+    def merge(self, other: NormalAccumulator) -> None:
+        """Add the pixels pooled by ``other``."""
+        self._n += other._n
+        self._sq += other._sq
+        self._sum += other._sum
+        self._under = [a + b for a, b in zip(self._under, other._under, strict=True)]
+
+    def state(self) -> dict[str, Any]:
+        """The pooled sums, JSON-ready; ``from_state`` restores them."""
+        return {"n": self._n, "sq": self._sq, "sum": self._sum, "under": list(self._under)}
+
+    @classmethod
+    def from_state(cls, state: Mapping[str, Any]) -> NormalAccumulator:
+        acc = cls()
+        acc._n, acc._sq, acc._sum = int(state["n"]), float(state["sq"]), float(state["sum"])
+        acc._under = [int(v) for v in state["under"]]
+        return acc
+
     def result(self) -> NormalMetrics:
         if self._n == 0:
             nan = math.nan
@@ -812,7 +850,8 @@ class NormalAccumulator:
 # ----------------------------------------------------------------------------------------------
 
 
-def _markdown(header: list[str], rows: list[list[str]]) -> str:
+def markdown_table(header: list[str], rows: list[list[str]]) -> str:
+    """A Markdown table, the first column left-aligned and the others right-aligned."""
     widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
 
     def line(cells: list[str]) -> str:
@@ -836,20 +875,20 @@ def format_pose_report(report: PoseReport, keys: Iterable[str] = METRIC_KEYS, di
     ]
     rows.append(["mean", str(sum(report.counts.values())), str(sum(report.matched.values())),
                  *(f"{report.mean[k]:.{digits}f}" for k in keys)])
-    return _markdown(header, rows)
+    return markdown_table(header, rows)
 
 
 def format_pixel_metrics(depth: DepthMetrics | None = None, normals: NormalMetrics | None = None) -> str:
     """Markdown tables of the depth and/or normal metrics (whichever is given)."""
     parts = []
     if depth is not None:
-        parts.append(_markdown(
+        parts.append(markdown_table(
             ["depth", "pixels", "RMSE (m)", "REL", "MAE (m)", "d1.05 %", "d1.10 %", "d1.25 %"],
             [["", str(depth.n_pixels), f"{depth.rmse_m:.4f}", f"{depth.rel:.4f}", f"{depth.mae_m:.4f}",
               f"{depth.delta_105:.2f}", f"{depth.delta_110:.2f}", f"{depth.delta_125:.2f}"]],
         ))
     if normals is not None:
-        parts.append(_markdown(
+        parts.append(markdown_table(
             ["normals", "pixels", "RMSE (rad)", "MAE (rad)", "<11.25 %", "<22.5 %", "<30 %"],
             [["", str(normals.n_pixels), f"{normals.rmse_rad:.4f}", f"{normals.mae_rad:.4f}",
               f"{normals.under_11_25:.2f}", f"{normals.under_22_5:.2f}", f"{normals.under_30:.2f}"]],

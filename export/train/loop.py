@@ -35,6 +35,11 @@ DONE_FILE = "done.json"
 # ---------------------------------------------------------------- atomic files
 
 
+def log(message: str) -> None:
+    """A progress line of the training command, with the time of day."""
+    print(f"[export.train {time.strftime('%H:%M:%S')}] {message}", flush=True)
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to a temporary sibling, fsync it, and rename it over ``path``."""
     path = Path(path)

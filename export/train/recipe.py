@@ -46,12 +46,13 @@ from export.train.data import (
     resolve_split,
     split_refs,
 )
-from export.train.loop import Budget, StopFlag, atomic_write_bytes, atomic_write_json, read_json
+from export.train.loop import Budget, StopFlag, atomic_write_bytes, atomic_write_json, log, read_json
+from export.train.report import step_report
 from transnet_infer.categories import CATEGORIES
 from transnet_infer.datasets import ClearPoseDataset, category_mean_sizes
 from transnet_infer.errors import DatasetError, InputError
 
-STEPS = ("data", "stage1", "stage2", "export", "eval", "all")
+STEPS = ("data", "stage1", "stage2", "export", "eval", "report", "all")
 CONFIG_FILE = "config.json"
 DEFAULT_RUN_DIR = Path("~/.cache/transnet-infer/run")
 
@@ -218,10 +219,6 @@ def _provenance(run: Run) -> dict[str, Any]:
             "command": run.command, "train_seed": c.seed}
 
 
-def _log(message: str) -> None:
-    print(f"[export.train {time.strftime('%H:%M:%S')}] {message}", flush=True)
-
-
 # ---------------------------------------------------------------- steps
 
 
@@ -251,17 +248,17 @@ def step_data(run: Run, budget: Budget, stop: StopFlag) -> bool:
                 n = min(total, done + chunk)
                 t0 = time.perf_counter()
                 synth(run.data_root, split, n, c)
-                _log(f"data: {split} scenes 0..{n - 1} present ({time.perf_counter() - t0:.0f} s)")
+                log(f"data: {split} scenes 0..{n - 1} present ({time.perf_counter() - t0:.0f} s)")
                 done = n
                 if done < total and (stop.requested or not budget.allows(time.perf_counter() - t0)):
-                    _log("data: out of time; rerun to continue rendering")
+                    log("data: out of time; rerun to continue rendering")
                     return False
     index = build_instance_cache(run.data_root, resolve_split(run.data_root, "train", c.train_sets),
                                  run.dir / "cache" / "train", _cache_settings(c), budget)
     if index is None:
-        _log("data: out of time while caching; rerun to continue")
+        log("data: out of time while caching; rerun to continue")
         return False
-    _log(f"data: {index.instances} training instances in {len(index.frames)} frames")
+    log(f"data: {index.instances} training instances in {len(index.frames)} frames")
     return True
 
 
@@ -287,12 +284,12 @@ def step_stage1(run: Run, budget: Budget, stop: StopFlag, max_steps: int | None 
         settings = _stage1_settings(c, net)
         outcome = s1.train_stage1(run.dir / net, dataset, settings, NormConstants(), budget, fingerprint,
                                   max_steps=max_steps, stop=stop)
-        _log(f"stage1 {net}: step {outcome.step}/{outcome.total_steps} ({outcome.steps_run} this call, "
+        log(f"stage1 {net}: step {outcome.step}/{outcome.total_steps} ({outcome.steps_run} this call, "
              f"{outcome.seconds:.0f} s)")
         if not outcome.finished:
             return False
     if any(not (run.dir / net / s1.NET_FILE).exists() for net in s1.NETS):
-        _log("stage1: waiting for the other net; run the stage1 step again once it is trained")
+        log("stage1: waiting for the other net; run the stage1 step again once it is trained")
         return False
     if not (run.dir / "stage1.pt").exists():
         nets = [s1.load_net(run.dir / net / s1.NET_FILE, net) for net in s1.NETS]
@@ -321,13 +318,13 @@ def step_stage2(run: Run, budget: Budget, stop: StopFlag, max_steps: int | None 
     finally:
         torch.set_grad_enabled(True)
     if not complete:
-        _log("stage2: out of time while precomputing stage-1 outputs; rerun to continue")
+        log("stage2: out of time while precomputing stage-1 outputs; rerun to continue")
         return False
     dataset = s2.PointCloudDataset(inputs, training_mean_sizes(run), c.num_points, c.seed, c.patch_size)
     outcome = s2.train_stage2(run.variant("stage2"), dataset, _stage2_settings(c), budget,
                               {**_data_fingerprint(run), "views": c.stage2_views}, _provenance(run),
                               max_steps=max_steps, stop=stop)
-    _log(f"stage2 ({c.features}): step {outcome.step}/{outcome.total_steps} ({outcome.steps_run} this call, "
+    log(f"stage2 ({c.features}): step {outcome.step}/{outcome.total_steps} ({outcome.steps_run} this call, "
          f"{outcome.seconds:.0f} s)")
     return outcome.finished
 
@@ -348,7 +345,7 @@ def step_export(run: Run, budget: Budget, stop: StopFlag) -> bool:
         crop_scale=c.crop_scale, min_crop_px=c.min_crop_px, rgb_mean=norm.rgb_mean, rgb_std=norm.rgb_std,
         depth_norm=norm.depth_norm(),
     )
-    _log(f"export: wrote {manifest}")
+    log(f"export: wrote {manifest}")
     return True
 
 
@@ -376,11 +373,14 @@ def step_eval(run: Run, budget: Budget, stop: StopFlag) -> bool:
     with open(pred_path, "a") as f:
         for ref in split_refs(run.data_root, resolve_split(run.data_root, "test", c.test_sets)):
             frame = ds.load(ref)
-            gt.extend(PoseRecord.make(frame.key, i.object_id, i.category, i.R, i.t, i.size) for i in frame.instances)
+            # As `transnet-infer eval`: an instance with no pixel in the label image is not scored.
+            visible = set(np.unique(frame.label).tolist())
+            gt.extend(PoseRecord.make(frame.key, i.object_id, i.category, i.R, i.t, i.size)
+                      for i in frame.instances if i.object_id in visible)
             if frame.key in done:
                 continue
             if stop.requested or not budget.allows(5.0):
-                _log("eval: out of time; rerun to continue")
+                log("eval: out of time; rerun to continue")
                 return False
             categories = {i.object_id: i.category for i in frame.instances}
             try:
@@ -393,7 +393,7 @@ def step_eval(run: Run, budget: Budget, stop: StopFlag) -> bool:
     preds = [{"frame": r["frame"], **o} for r in done.values() for o in r["objects"]]
     report = evaluate_poses(gt, preds)
     atomic_write_json(out / "metrics.json", {k: v for k, v in report.to_dict().items() if k != "instances"})
-    _log(f"eval ({c.features}): {len(done)} frames, mean " +
+    log(f"eval ({c.features}): {len(done)} frames, mean " +
          ", ".join(f"{k} {v:.1f}" for k, v in report.mean.items() if np.isfinite(v)))
     return True
 
@@ -407,11 +407,14 @@ def run_step(step: str, run: Run, budget: Budget, max_steps: int | None = None,
     if step not in STEPS:
         raise InputError("step", f"must be one of {STEPS}, got {step!r}")
     torch.set_num_threads(run.config.threads)
-    chain = ("data", "stage1", "stage2", "export", "eval") if step == "all" else (step,)
+    chain: tuple[str, ...] = (step,)
+    if step == "all":
+        # The report sets the variants beside the full features: a variant's run leaves it to that one.
+        chain = ("data", "stage1", "stage2", "export", "eval") + (("report",) if run.config.features == "full" else ())
     with StopFlag() as stop:
         for name in chain:
             fn = {"data": step_data, "stage1": step_stage1, "stage2": step_stage2, "export": step_export,
-                  "eval": step_eval}[name]
+                  "eval": step_eval, "report": step_report}[name]
             kwargs = {"max_steps": max_steps} if name in ("stage1", "stage2") else {}
             if name == "stage1":
                 kwargs["nets"] = nets

@@ -1,0 +1,225 @@
+"""The report step: the paper's experiments on the held-out test split of a run.
+
+One pass over the test frames (ground-truth masks as input, as in the paper) runs every
+configuration of :data:`CONFIGS` whose models the run has, and stage 1 alone for the pixel
+metrics. It writes to ``<run>/report/``:
+
+    frames.jsonl     per frame: every configuration's predictions and the frame's pixel sums
+                     (the step resumes from it)
+    report.json      the pose reports (per category and mean) and the pixel metrics
+    tables.md        Tables 1, 3, 4-5, 6 and the per-category rows, as docs/RESULTS.md shows them
+    plots/*.png      accuracy against the rotation, translation and IoU thresholds (TransNet EST/EST)
+
+Depth and normal metrics are pooled over the pixels of the instance masks in the 128 x 128
+stage-1 patches, ground truth cropped with the same nearest-neighbour resampling as the raw
+depth; "raw" scores the sensor's depth as it is (a missing pixel is an error of its whole depth).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from export.train.data import resolve_split, split_refs
+from export.train.loop import Budget, StopFlag, atomic_write_bytes, atomic_write_json, log
+from transnet_infer import crop
+from transnet_infer.datasets import ClearPoseDataset
+from transnet_infer.errors import InputError
+from transnet_infer.metrics import (
+    DepthAccumulator,
+    NormalAccumulator,
+    PoseRecord,
+    evaluate_poses,
+    format_pose_report,
+    markdown_table,
+)
+
+FRAMES_FILE = "frames.jsonl"
+TABLE1_KEYS = ("3D25", "3D50", "3D75", "3D25_nocs", "3D50_nocs", "3D75_nocs",
+               "5deg2cm", "5deg5cm", "10deg5cm", "10deg10cm")
+TABLE6_KEYS = (*TABLE1_KEYS, "5deg", "10deg", "2cm", "5cm", "10cm")
+
+
+@dataclass(frozen=True)
+class Config:
+    """One way to run stage 2: the point features it was trained on, and where depth and normals come from."""
+
+    features: str
+    depth: str  # "EST": stage 1's completed depth; "GT": the ground-truth depth
+    normals: str  # "EST" or "GT"
+
+    @property
+    def name(self) -> str:
+        return f"{self.features}:{self.depth}/{self.normals}"
+
+
+TRANSNET = Config("full", "EST", "EST")
+CONFIGS = (TRANSNET, Config("full", "GT", "GT"), Config("full", "GT", "EST"), Config("full", "EST", "GT"),
+           Config("no_normals", "EST", "EST"), Config("depth_only", "EST", "EST"))
+PIXEL_SETS = ("depth_raw", "depth_completed", "normals")
+
+
+def models_dir(run_dir: Path, features: str) -> Path:
+    return run_dir / ("models" if features == "full" else f"models_{features}")
+
+
+def _read_done(path: Path) -> dict[str, dict[str, Any]]:
+    done: dict[str, dict[str, Any]] = {}
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                break  # a line cut by a kill: that frame runs again
+            done[record["frame"]] = record
+    return done
+
+
+def frame_record(frame, estimators: Mapping[str, Any], configs: tuple[Config, ...]) -> dict[str, Any]:
+    """Every configuration's predictions on one frame and the frame's pooled pixel sums."""
+    visible = set(np.unique(frame.label).tolist())
+    categories = {i.object_id: i.category for i in frame.instances if i.object_id in visible}
+    record: dict[str, Any] = {"frame": frame.key, "predictions": {}, "errors": {}}
+    for c in configs:
+        given = {}
+        if c.depth == "GT":
+            given["completed_depth"] = frame.depth_true
+        if c.normals == "GT":
+            given["normals"] = frame.normals
+        try:
+            estimate = estimators[c.features].estimate(frame.rgb, frame.depth, frame.K, frame.label, categories,
+                                                       **given)
+        except InputError as exc:
+            record["predictions"][c.name] = []
+            record["errors"][c.name] = str(exc)
+            continue
+        record["predictions"][c.name] = estimate.to_dict(frame.key)["objects"]
+    accumulators = {name: (DepthAccumulator() if name.startswith("depth") else NormalAccumulator())
+                    for name in PIXEL_SETS}
+    patches, _ = estimators["full"].stage1(frame.rgb, frame.depth, frame.label, categories)
+    for p in patches:
+        depth_true = crop.crop_patch(frame.depth_true, p.box, cv2.INTER_NEAREST)
+        normals_true = crop.crop_patch(frame.normals, p.box, cv2.INTER_NEAREST)
+        accumulators["depth_raw"].add(p.raw_depth, depth_true, p.mask)
+        accumulators["depth_completed"].add(p.completed_depth, depth_true, p.mask)
+        accumulators["normals"].add(p.normals, normals_true, p.mask)
+    record["pixels"] = {name: acc.state() for name, acc in accumulators.items()}
+    record["ground_truth"] = [
+        {"object_id": i.object_id, "category": i.category, "R": np.asarray(i.R).tolist(),
+         "t": np.asarray(i.t).tolist(), "size": np.asarray(i.size).tolist()}
+        for i in frame.instances if i.object_id in visible
+    ]
+    return record
+
+
+def summarize(records: list[dict[str, Any]], configs: tuple[Config, ...]):
+    """The pose report of each configuration and the pooled pixel metrics of the records."""
+    gt = [PoseRecord.make(r["frame"], g["object_id"], g["category"], g["R"], g["t"], g["size"])
+          for r in records for g in r["ground_truth"]]
+    reports = {}
+    for c in configs:
+        preds = [{"frame": r["frame"], **o} for r in records for o in r["predictions"][c.name]]
+        reports[c.name] = evaluate_poses(gt, preds)
+    pixels = {}
+    for name in PIXEL_SETS:
+        cls = DepthAccumulator if name.startswith("depth") else NormalAccumulator
+        total = cls()
+        for r in records:
+            total.merge(cls.from_state(r["pixels"][name]))
+        pixels[name] = total.result()
+    return reports, pixels
+
+
+def _row(label: str, report, keys) -> list[str]:
+    return [label, *(f"{report.mean[k]:.1f}" for k in keys)]
+
+
+def tables(reports: Mapping[str, Any], pixels: Mapping[str, Any]) -> str:
+    """The Markdown of the report's tables (mean over categories, percent of instances)."""
+    def have(*names: str) -> bool:
+        return all(n in reports for n in names)
+
+    parts = []
+    baseline, no_normals = Config("depth_only", "EST", "EST").name, Config("no_normals", "EST", "EST").name
+    if have(TRANSNET.name, baseline):
+        parts += ["Table 1: TransNet against the depth-only baseline (EST/EST)", "",
+                  markdown_table(["method", *TABLE1_KEYS],
+                                 [_row("TransNet", reports[TRANSNET.name], TABLE1_KEYS),
+                                  _row("depth-only baseline", reports[baseline], TABLE1_KEYS)]), ""]
+    if have(TRANSNET.name, no_normals):
+        parts += ["Table 3: the generalized point cloud with and without normals (EST/EST)", "",
+                  markdown_table(["point features", *TABLE1_KEYS],
+                                 [_row("RGB, depth, normals, rays", reports[TRANSNET.name], TABLE1_KEYS),
+                                  _row("RGB, depth, rays (no normals)", reports[no_normals], TABLE1_KEYS)]), ""]
+    d_raw, d_est, n_est = pixels["depth_raw"], pixels["depth_completed"], pixels["normals"]
+    parts += ["Tables 4 and 5: depth inside the instance masks; normals", "",
+              markdown_table(["depth", "pixels", "RMSE (m)", "REL", "MAE (m)", "d1.05 %", "d1.10 %", "d1.25 %"],
+                             [[label, str(d.n_pixels), f"{d.rmse_m:.4f}", f"{d.rel:.4f}", f"{d.mae_m:.4f}",
+                               f"{d.delta_105:.2f}", f"{d.delta_110:.2f}", f"{d.delta_125:.2f}"]
+                              for label, d in (("raw sensor", d_raw), ("completed (stage 1)", d_est))]), "",
+              markdown_table(["normals", "pixels", "RMSE (rad)", "MAE (rad)", "<11.25 deg %", "<22.5 deg %",
+                              "<30 deg %"],
+                             [["estimated (stage 1)", str(n_est.n_pixels), f"{n_est.rmse_rad:.4f}",
+                               f"{n_est.mae_rad:.4f}", f"{n_est.under_11_25:.2f}", f"{n_est.under_22_5:.2f}",
+                               f"{n_est.under_30:.2f}"]]), ""]
+    combos = [c for c in CONFIGS if c.features == "full" and c.name in reports]
+    parts += ["Table 6: stage 2 fed ground-truth (GT) or estimated (EST) depth / normals", "",
+              markdown_table(["depth / normals", *TABLE6_KEYS],
+                             [_row(f"{c.depth}/{c.normals}", reports[c.name], TABLE6_KEYS) for c in combos]), ""]
+    if TRANSNET.name in reports:
+        parts += ["Per category: TransNet EST/EST", "", format_pose_report(reports[TRANSNET.name], TABLE6_KEYS), ""]
+    return "\n".join(parts)
+
+
+def step_report(run, budget: Budget, stop: StopFlag) -> bool:
+    """Run the report over the run's test split (resumable); False when it stopped early."""
+    from transnet_infer.cli.evaluate import write_plots
+    from transnet_infer.estimator import Estimator
+
+    c = run.config
+    out = run.dir / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    available = {f for f in {cfg.features for cfg in CONFIGS} if (models_dir(run.dir, f) / "manifest.json").exists()}
+    if "full" not in available:
+        raise InputError("--run-dir", f"{run.dir} has no exported models/ yet: run the export step first")
+    for f in sorted({cfg.features for cfg in CONFIGS} - available):
+        log(f"report: no {models_dir(run.dir, f).name}/ in the run: its rows are left out")
+    configs = tuple(cfg for cfg in CONFIGS if cfg.features in available)
+    estimators = {f: Estimator(models_dir(run.dir, f), threads=c.threads, seed=c.seed) for f in available}
+    path = out / FRAMES_FILE
+    done = _read_done(path)
+    # Frames of an earlier report that lacked a configuration are redone.
+    done = {k: r for k, r in done.items() if all(cfg.name in r["predictions"] for cfg in configs)}
+    atomic_write_bytes(path, "".join(json.dumps(r) + "\n" for r in done.values()).encode())
+    ds = ClearPoseDataset(run.data_root, load_true=True)
+    refs = split_refs(run.data_root, resolve_split(run.data_root, "test", c.test_sets))
+    with open(path, "a") as f:
+        for ref in refs:
+            if ref.key in done:
+                continue
+            if stop.requested or not budget.allows(10.0):
+                log(f"report: out of time after {len(done)} of {len(refs)} frames; rerun to continue")
+                return False
+            frame = ds.load(ref)
+            done[frame.key] = record = frame_record(frame, estimators, configs)
+            f.write(json.dumps(record) + "\n")
+            f.flush()
+    records = list(done.values())
+    reports, pixels = summarize(records, configs)
+    atomic_write_json(out / "report.json", {
+        "frames": len(records), "models": {f: str(models_dir(run.dir, f)) for f in sorted(available)},
+        "poses": {name: {k: v for k, v in r.to_dict().items() if k != "instances"} for name, r in reports.items()},
+        "pixels": {name: m.to_dict() for name, m in pixels.items()},
+    })
+    text = tables(reports, pixels)
+    (out / "tables.md").write_text(text)
+    write_plots(reports[TRANSNET.name], out / "plots")
+    log(f"report: {len(records)} frames -> {out}")
+    print(text)
+    return True
