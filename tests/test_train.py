@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from export.nets import DepthNet, NormalNet, PointformerNet, Stage1Net
+from export.quantize import main as quantize_main
 from export.synth.__main__ import main as synth_main
 from export.train import stage1 as s1
 from export.train import stage2 as s2
@@ -358,5 +359,11 @@ def test_recipe_all_steps_on_the_tiny_set(tiny, tmp_path):
     frames = (run / "report" / "frames.jsonl").read_text()
     assert train_main(["report", "--run-dir", str(run)]) == 0  # resumes: nothing to redo
     assert (run / "report" / "frames.jsonl").read_text() == frames
+    # An int8 stage 1 added to the models since: the frames are redone with its rows.
+    assert quantize_main(["--models", str(run / "models"), "--calibration", str(root), "--patches", "4"]) == 0
+    assert train_main(["report", "--run-dir", str(run)]) == 0
+    report = json.loads((run / "report" / "report.json").read_text())
+    assert "full-int8:EST/EST" in report["poses"] and report["pixels"]["depth_completed_int8"]["n_pixels"] > 0
+    assert "int8 stage 1 against fp32" in (run / "report" / "tables.md").read_text()
     depth_log = read_log(run / "depth" / "log.jsonl")
     assert [r["step"] for r in depth_log] == list(range(1, len(depth_log) + 1))

@@ -7,7 +7,8 @@ metrics. It writes to ``<run>/report/``:
     frames.jsonl     per frame: every configuration's predictions and the frame's pixel sums
                      (the step resumes from it)
     report.json      the pose reports (per category and mean) and the pixel metrics
-    tables.md        Tables 1, 3, 4-5, 6 and the per-category rows, as docs/RESULTS.md shows them
+    tables.md        Tables 1, 3, 4-5, 6, the per-category rows, and, where the models have a
+                     stage1_int8 graph, its accuracy beside fp32 (docs/PERFORMANCE.md)
     plots/*.png      accuracy against the rotation, translation and IoU thresholds (TransNet EST/EST)
 
 Depth and normal metrics are pooled over the pixels of the instance masks in the 128 x 128
@@ -53,16 +54,25 @@ class Config:
     features: str
     depth: str  # "EST": stage 1's completed depth; "GT": the ground-truth depth
     normals: str  # "EST" or "GT"
+    precision: str = "fp32"  # of stage 1 ("int8": the models' stage1_int8 graph)
 
     @property
     def name(self) -> str:
-        return f"{self.features}:{self.depth}/{self.normals}"
+        return f"{self.features}{'-int8' if self.precision == 'int8' else ''}:{self.depth}/{self.normals}"
+
+    @property
+    def models(self) -> str:
+        """Key of the estimator: the feature variant, and the precision of its stage 1."""
+        return self.features + ("-int8" if self.precision == "int8" else "")
 
 
 TRANSNET = Config("full", "EST", "EST")
+TRANSNET_INT8 = Config("full", "EST", "EST", "int8")
 CONFIGS = (TRANSNET, Config("full", "GT", "GT"), Config("full", "GT", "EST"), Config("full", "EST", "GT"),
-           Config("no_normals", "EST", "EST"), Config("depth_only", "EST", "EST"))
-PIXEL_SETS = ("depth_raw", "depth_completed", "normals")
+           Config("no_normals", "EST", "EST"), Config("depth_only", "EST", "EST"), TRANSNET_INT8)
+# Pixel metrics: (name, estimator key, what is scored)
+PIXEL_SETS = (("depth_raw", "full", "raw"), ("depth_completed", "full", "depth"), ("normals", "full", "normals"),
+              ("depth_completed_int8", "full-int8", "depth"), ("normals_int8", "full-int8", "normals"))
 
 
 def models_dir(run_dir: Path, features: str) -> Path:
@@ -93,23 +103,27 @@ def frame_record(frame, estimators: Mapping[str, Any], configs: tuple[Config, ..
         if c.normals == "GT":
             given["normals"] = frame.normals
         try:
-            estimate = estimators[c.features].estimate(frame.rgb, frame.depth, frame.K, frame.label, categories,
+            estimate = estimators[c.models].estimate(frame.rgb, frame.depth, frame.K, frame.label, categories,
                                                        **given)
         except InputError as exc:
             record["predictions"][c.name] = []
             record["errors"][c.name] = str(exc)
             continue
         record["predictions"][c.name] = estimate.to_dict(frame.key)["objects"]
-    accumulators = {name: (DepthAccumulator() if name.startswith("depth") else NormalAccumulator())
-                    for name in PIXEL_SETS}
-    patches, _ = estimators["full"].stage1(frame.rgb, frame.depth, frame.label, categories)
-    for p in patches:
-        depth_true = crop.crop_patch(frame.depth_true, p.box, cv2.INTER_NEAREST)
-        normals_true = crop.crop_patch(frame.normals, p.box, cv2.INTER_NEAREST)
-        accumulators["depth_raw"].add(p.raw_depth, depth_true, p.mask)
-        accumulators["depth_completed"].add(p.completed_depth, depth_true, p.mask)
-        accumulators["normals"].add(p.normals, normals_true, p.mask)
-    record["pixels"] = {name: acc.state() for name, acc in accumulators.items()}
+    record["pixels"] = {}
+    for key in sorted({key for _, key, _ in PIXEL_SETS if key in estimators}):
+        patches, _ = estimators[key].stage1(frame.rgb, frame.depth, frame.label, categories)
+        for name, k, scored in PIXEL_SETS:
+            if k != key:
+                continue
+            acc = NormalAccumulator() if scored == "normals" else DepthAccumulator()
+            for p in patches:
+                if scored == "normals":
+                    acc.add(p.normals, crop.crop_patch(frame.normals, p.box, cv2.INTER_NEAREST), p.mask)
+                else:
+                    depth_true = crop.crop_patch(frame.depth_true, p.box, cv2.INTER_NEAREST)
+                    acc.add(p.raw_depth if scored == "raw" else p.completed_depth, depth_true, p.mask)
+            record["pixels"][name] = acc.state()
     record["ground_truth"] = [
         {"object_id": i.object_id, "category": i.category, "R": np.asarray(i.R).tolist(),
          "t": np.asarray(i.t).tolist(), "size": np.asarray(i.size).tolist()}
@@ -127,8 +141,10 @@ def summarize(records: list[dict[str, Any]], configs: tuple[Config, ...]):
         preds = [{"frame": r["frame"], **o} for r in records for o in r["predictions"][c.name]]
         reports[c.name] = evaluate_poses(gt, preds)
     pixels = {}
-    for name in PIXEL_SETS:
-        cls = DepthAccumulator if name.startswith("depth") else NormalAccumulator
+    for name, _, scored in PIXEL_SETS:
+        if not records or name not in records[0]["pixels"]:
+            continue
+        cls = NormalAccumulator if scored == "normals" else DepthAccumulator
         total = cls()
         for r in records:
             total.merge(cls.from_state(r["pixels"][name]))
@@ -168,10 +184,19 @@ def tables(reports: Mapping[str, Any], pixels: Mapping[str, Any]) -> str:
                              [["estimated (stage 1)", str(n_est.n_pixels), f"{n_est.rmse_rad:.4f}",
                                f"{n_est.mae_rad:.4f}", f"{n_est.under_11_25:.2f}", f"{n_est.under_22_5:.2f}",
                                f"{n_est.under_30:.2f}"]]), ""]
-    combos = [c for c in CONFIGS if c.features == "full" and c.name in reports]
+    combos = [c for c in CONFIGS if c.features == "full" and c.precision == "fp32" and c.name in reports]
     parts += ["Table 6: stage 2 fed ground-truth (GT) or estimated (EST) depth / normals", "",
               markdown_table(["depth / normals", *TABLE6_KEYS],
                              [_row(f"{c.depth}/{c.normals}", reports[c.name], TABLE6_KEYS) for c in combos]), ""]
+    if have(TRANSNET.name, TRANSNET_INT8.name) and "depth_completed_int8" in pixels:
+        fp32, int8 = pixels["depth_completed"], pixels["depth_completed_int8"]
+        parts += ["int8 stage 1 against fp32 (EST/EST)", "",
+                  markdown_table(["stage 1", *TABLE1_KEYS, "depth MAE (m)", "normals MAE (rad)"],
+                                 [_row("fp32", reports[TRANSNET.name], TABLE1_KEYS)
+                                  + [f"{fp32.mae_m:.4f}", f"{pixels['normals'].mae_rad:.4f}"],
+                                  _row("int8", reports[TRANSNET_INT8.name], TABLE1_KEYS)
+                                  + [f"{int8.mae_m:.4f}", f"{pixels['normals_int8'].mae_rad:.4f}"]]),
+                  f"\nDepth MAE change fp32 -> int8: {100 * (int8.mae_m / fp32.mae_m - 1):+.1f} %", ""]
     if TRANSNET.name in reports:
         parts += ["Per category: TransNet EST/EST", "", format_pose_report(reports[TRANSNET.name], TABLE6_KEYS), ""]
     return "\n".join(parts)
@@ -190,12 +215,17 @@ def step_report(run, budget: Budget, stop: StopFlag) -> bool:
         raise InputError("--run-dir", f"{run.dir} has no exported models/ yet: run the export step first")
     for f in sorted({cfg.features for cfg in CONFIGS} - available):
         log(f"report: no {models_dir(run.dir, f).name}/ in the run: its rows are left out")
-    configs = tuple(cfg for cfg in CONFIGS if cfg.features in available)
     estimators = {f: Estimator(models_dir(run.dir, f), threads=c.threads, seed=c.seed) for f in available}
+    if estimators["full"].manifest.stage1_int8 is not None:
+        estimators[TRANSNET_INT8.models] = Estimator(models_dir(run.dir, "full"), threads=c.threads, seed=c.seed,
+                                                     precision="int8")
+    configs = tuple(cfg for cfg in CONFIGS if cfg.models in estimators)
     path = out / FRAMES_FILE
     done = _read_done(path)
-    # Frames of an earlier report that lacked a configuration are redone.
-    done = {k: r for k, r in done.items() if all(cfg.name in r["predictions"] for cfg in configs)}
+    # Frames of an earlier report that lacked a configuration (models exported since) are redone.
+    pixel_sets = {name for name, key, _ in PIXEL_SETS if key in estimators}
+    done = {k: r for k, r in done.items()
+            if all(cfg.name in r["predictions"] for cfg in configs) and pixel_sets <= set(r["pixels"])}
     atomic_write_bytes(path, "".join(json.dumps(r) + "\n" for r in done.values()).encode())
     ds = ClearPoseDataset(run.data_root, load_true=True)
     refs = split_refs(run.data_root, resolve_split(run.data_root, "test", c.test_sets))
@@ -214,6 +244,7 @@ def step_report(run, budget: Budget, stop: StopFlag) -> bool:
     reports, pixels = summarize(records, configs)
     atomic_write_json(out / "report.json", {
         "frames": len(records), "models": {f: str(models_dir(run.dir, f)) for f in sorted(available)},
+        "configurations": [cfg.name for cfg in configs],
         "poses": {name: {k: v for k, v in r.to_dict().items() if k != "instances"} for name, r in reports.items()},
         "pixels": {name: m.to_dict() for name, m in pixels.items()},
     })
