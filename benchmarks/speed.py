@@ -410,26 +410,32 @@ def batch_root(root: Path, scenes: int) -> Path:
     return root
 
 
-def predict_rates(models: Path, precision: str, scenes: int, workers: Sequence[int], threads: int | None,
-                  tmp: Path) -> dict[int, dict[str, float]]:
-    """``transnet-infer predict`` frames/s at each worker count: its own summary and the wall clock."""
+def predict_configs(threads: int) -> list[tuple[int, int]]:
+    """(workers, threads per worker) to run: one worker at 1 thread and at all of them, and the
+    cores split among two workers (the 2-worker speed-up is over the 1-thread single worker)."""
+    configs = [(1, 1), (1, threads), (2, max(1, threads // 2))]
+    return list(dict.fromkeys(configs))
+
+
+def predict_rates(models: Path, precision: str, scenes: int, configs: Sequence[tuple[int, int]],
+                  tmp: Path) -> dict[str, dict[str, float]]:
+    """``transnet-infer predict`` frames/s for each (workers, threads): its own summary and the wall clock."""
     root = batch_root(tmp / "batch", scenes)
     out = {}
-    for w in workers:
-        cmd = [sys.executable, "-m", "transnet_infer.cli", "predict", str(root), "-o", str(tmp / f"out{w}"),
-               "--models", str(models), "--precision", precision, "--workers", str(w), "--overwrite",
-               "--no-progress"]
-        if threads is not None:
-            cmd += ["--threads", str(max(1, threads // w))]
-        t = time.perf_counter()
+    for w, t in configs:
+        cmd = [sys.executable, "-m", "transnet_infer.cli", "predict", str(root), "-o", str(tmp / f"out{w}x{t}"),
+               "--models", str(models), "--precision", precision, "--workers", str(w), "--threads", str(t),
+               "--overwrite", "--no-progress"]
+        start = time.perf_counter()
         proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
-        wall = time.perf_counter() - t
+        wall = time.perf_counter() - start
         match = re.search(r"(\d+) frames in [\d.]+ s \(([\d.]+) frames/s\)", proc.stdout)
         if proc.returncode != 0 or match is None:
-            raise SystemExit(f"error: predict --workers {w} failed ({proc.returncode}): {proc.stderr[-2000:]}")
+            raise SystemExit(f"error: predict --workers {w} --threads {t} failed ({proc.returncode}): "
+                             f"{proc.stderr[-2000:]}")
         frames = int(match.group(1))
-        out[w] = {"frames": frames, "frames_per_s": float(match.group(2)), "wall_s": wall,
-                  "frames_per_s_with_startup": frames / wall}
+        out[f"{w}x{t}"] = {"workers": w, "threads": t, "frames": frames, "frames_per_s": float(match.group(2)),
+                           "wall_s": wall, "frames_per_s_with_startup": frames / wall}
     return out
 
 
@@ -503,6 +509,8 @@ def report(r: Mapping) -> str:
                          f"({round(res['peak_rss_per_call_mib']):+d} MiB within a call)")
         if "torch_over_onnx" in r:
             lines.append(f"  torch / onnx, median total: {r['torch_over_onnx'][n]:.2f}")
+        if "torch_over_onnx_fp32" in r:
+            lines.append(f"  torch / onnx-fp32, median total: {r['torch_over_onnx_fp32'][n]:.2f}")
         if "int8_stage1_speedup" in r:
             lines.append(f"  stage 1 onnx-fp32 / onnx int8, medians: {r['int8_stage1_speedup'][n]:.2f}")
     peak = r["peak_gmac_s"]
@@ -517,9 +525,13 @@ def report(r: Mapping) -> str:
         lines.append("")
         lines += [f"{k}: {_ms(v)} ms (fresh interpreter)" for k, v in r["import_s"].items()]
         lines.append(f"Estimator(): {_ms(r['construct_s'])} ms")
-    for w, b in r.get("predict", {}).items():
-        lines.append(f"predict --workers {w}: {b['frames_per_s']:.2f} frames/s ({b['frames']} frames; "
-                     f"{b['frames_per_s_with_startup']:.2f} with process start-up)")
+    rates = r.get("predict", {})
+    for b in rates.values():
+        lines.append(f"predict --workers {b['workers']} --threads {b['threads']}: {b['frames_per_s']:.2f} frames/s "
+                     f"({b['frames']} frames; {b['frames_per_s_with_startup']:.2f} with process start-up)")
+    if "1x1" in rates and any(b["workers"] == 2 for b in rates.values()):
+        two = next(b for b in rates.values() if b["workers"] == 2)
+        lines.append(f"  2 workers / 1 worker at 1 thread: {two['frames_per_s'] / rates['1x1']['frames_per_s']:.2f}")
     if "memory" in r:
         m = r["memory"]
         lines.append(f"memory over {m['frames']} frames (no torch): {m['rss_after_warmup_mib']:.0f} MiB after "
@@ -624,11 +636,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 n: per["onnx-fp32"]["parts"]["stage1"]["median"] / per["onnx"]["parts"]["stage1"]["median"]
                 for n, per in result["frames"].items()
             }
-        if "torch" in pipelines:
-            result["torch_over_onnx"] = {
-                n: per["torch"]["parts"]["total"]["median"] / per["onnx"]["parts"]["total"]["median"]
-                for n, per in result["frames"].items()
-            }
+        for reference, key in (("onnx", "torch_over_onnx"), ("onnx-fp32", "torch_over_onnx_fp32")):
+            if "torch" in pipelines and reference in pipelines:
+                result[key] = {
+                    n: per["torch"]["parts"]["total"]["median"] / per[reference]["parts"]["total"]["median"]
+                    for n, per in result["frames"].items()
+                }
         macs = stage_macs(Path(folder))
         result["macs_per_instance"] = macs
         result["peak_gmac_s"] = {"onnxruntime fp32": matmul_rate_onnx(PEAK_N, threads),
@@ -640,8 +653,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             result["construct_s"] = construct_times(
                 lambda: Estimator(folder, threads=threads, precision=args.precision))
         if "predict" not in skip:
-            result["predict"] = predict_rates(Path(folder), args.precision, args.predict_scenes, (1, 2),
-                                              args.threads, tmp)
+            result["predict"] = predict_rates(Path(folder), args.precision, args.predict_scenes,
+                                              predict_configs(threads), tmp)
         if args.memory_frames > 0:
             result["memory"] = soak_in_child(Path(folder), args.precision, threads, args.memory_frames)
     finally:
