@@ -364,6 +364,11 @@ class ModelSet:
         if threads is not None:
             opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
+        # Idle pool threads sleep instead of spinning: each session has its own pool, and the
+        # spinning threads of the stage that just ran took the cores of the next one (2 cores,
+        # 6 instances: 200 -> 170 ms a frame; 1 instance: 60 -> 37 ms; docs/PERFORMANCE.md). It
+        # also leaves the cores to the robot's other processes between frames.
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         self._sessions = {}
         entries = {"stage1": INT8_ENTRY if precision == "int8" else "stage1", "stage2": "stage2"}
         for stage, entry in entries.items():
