@@ -51,8 +51,9 @@ class Estimator:
     providers : sequence of str, optional
         onnxruntime execution providers, in order of preference. Default: CPU only.
     threads : int, optional
-        Intra-op threads per onnxruntime session. Default: onnxruntime's (one per core). Idle
-        threads sleep rather than spin between graphs and calls (docs/PERFORMANCE.md).
+        Intra-op threads per onnxruntime session. Default: onnxruntime's (one per core). The
+        threads stop spinning when a graph ends, so none busy-waits between graphs and calls
+        (docs/PERFORMANCE.md).
     num_points : int, optional
         Points sampled per instance. Default: the manifest's ``num_points``.
     seed : int

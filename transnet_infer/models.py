@@ -364,11 +364,12 @@ class ModelSet:
         if threads is not None:
             opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
-        # Idle pool threads sleep instead of spinning: each session has its own pool, and the
-        # spinning threads of the stage that just ran took the cores of the next one (2 cores,
-        # 6 instances: 200 -> 170 ms a frame; 1 instance: 60 -> 37 ms; docs/PERFORMANCE.md). It
-        # also leaves the cores to the robot's other processes between frames.
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        # Pool threads spin while a graph runs and stop when it ends: each session has its own
+        # pool, and the threads of the stage that had just run kept spinning on the cores the next
+        # one needed (2 cores, 6 instances: 195 -> 155 ms a frame; spinning off altogether: 167 ms;
+        # docs/PERFORMANCE.md). It also leaves the cores to the robot's other processes between frames.
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "1")
+        opts.add_session_config_entry("session.force_spinning_stop", "1")
         self._sessions = {}
         entries = {"stage1": INT8_ENTRY if precision == "int8" else "stage1", "stage2": "stage2"}
         for stage, entry in entries.items():
