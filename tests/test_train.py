@@ -27,7 +27,7 @@ from export.train.data import (
     load_windows,
     resolve_split,
 )
-from export.train.loop import Budget, read_log
+from export.train.loop import Budget, read_log, resume_records
 from transnet_infer.categories import CATEGORIES
 from transnet_infer.cli.evaluate import CURVES
 from transnet_infer.crop import box_from_mask, crop_instance
@@ -367,3 +367,13 @@ def test_recipe_all_steps_on_the_tiny_set(tiny, tmp_path):
     assert "int8 stage 1 against fp32" in (run / "report" / "tables.md").read_text()
     depth_log = read_log(run / "depth" / "log.jsonl")
     assert [r["step"] for r in depth_log] == list(range(1, len(depth_log) + 1))
+
+
+def test_resume_records_drop_a_cut_line_and_what_is_not_kept(tmp_path):
+    path = tmp_path / "frames.jsonl"
+    lines = [json.dumps({"frame": f"s/{i}", "v": i}) for i in range(4)]
+    path.write_text("\n".join(lines[:3]) + "\n" + lines[3][:7])  # a kill cut the last line
+    done = resume_records(path, keep=lambda r: r["v"] != 1)
+    assert list(done) == ["s/0", "s/2"]
+    assert [json.loads(x)["frame"] for x in path.read_text().splitlines()] == ["s/0", "s/2"]
+    assert resume_records(tmp_path / "none.jsonl") == {}

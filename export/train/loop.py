@@ -67,6 +67,24 @@ def atomic_torch_save(obj: object, path: str | os.PathLike) -> None:
     os.replace(tmp, path)
 
 
+def resume_records(path: str | os.PathLike, keep=None) -> dict[str, dict[str, Any]]:
+    """The per-frame JSON lines of a resumable evaluation, by ``frame``, that ``keep(record)``
+    accepts (default: all); the file is rewritten with them, so that a line cut by a kill (and
+    what follows it) and the records not kept are gone, and their frames run again."""
+    path = Path(path)
+    done: dict[str, dict[str, Any]] = {}
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                break
+            if keep is None or keep(record):
+                done[record["frame"]] = record
+    atomic_write_bytes(path, "".join(json.dumps(r) + "\n" for r in done.values()).encode())
+    return done
+
+
 def read_json(path: str | os.PathLike) -> Any:
     """Parsed JSON file; a ModelError naming the file when it is unreadable."""
     try:

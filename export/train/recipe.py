@@ -46,7 +46,14 @@ from export.train.data import (
     resolve_split,
     split_refs,
 )
-from export.train.loop import Budget, StopFlag, atomic_write_bytes, atomic_write_json, log, read_json
+from export.train.loop import (
+    Budget,
+    StopFlag,
+    atomic_write_json,
+    log,
+    read_json,
+    resume_records,
+)
 from export.train.report import step_report
 from transnet_infer.categories import CATEGORIES
 from transnet_infer.datasets import ClearPoseDataset, category_mean_sizes
@@ -358,15 +365,7 @@ def step_eval(run: Run, budget: Budget, stop: StopFlag) -> bool:
     out = run.variant("eval")
     out.mkdir(parents=True, exist_ok=True)
     pred_path = out / "predictions.jsonl"
-    done = {}
-    if pred_path.exists():
-        for line in pred_path.read_text().splitlines():
-            try:
-                record = json.loads(line)
-            except json.JSONDecodeError:
-                break  # a line cut by a kill: that frame runs again
-            done[record["frame"]] = record
-    atomic_write_bytes(pred_path, "".join(json.dumps(r) + "\n" for r in done.values()).encode())
+    done = resume_records(pred_path)
     estimator = Estimator(run.variant("models"), threads=c.threads, seed=c.seed)
     ds = ClearPoseDataset(run.data_root, load_true=False)
     gt = []

@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from export.train.data import resolve_split, split_refs
-from export.train.loop import Budget, StopFlag, atomic_write_bytes, atomic_write_json, log
+from export.train.loop import Budget, StopFlag, atomic_write_json, log, resume_records
 from transnet_infer import crop
 from transnet_infer.datasets import ClearPoseDataset
 from transnet_infer.errors import InputError
@@ -77,18 +77,6 @@ PIXEL_SETS = (("depth_raw", "full", "raw"), ("depth_completed", "full", "depth")
 
 def models_dir(run_dir: Path, features: str) -> Path:
     return run_dir / ("models" if features == "full" else f"models_{features}")
-
-
-def _read_done(path: Path) -> dict[str, dict[str, Any]]:
-    done: dict[str, dict[str, Any]] = {}
-    if path.exists():
-        for line in path.read_text().splitlines():
-            try:
-                record = json.loads(line)
-            except json.JSONDecodeError:
-                break  # a line cut by a kill: that frame runs again
-            done[record["frame"]] = record
-    return done
 
 
 def frame_record(frame, estimators: Mapping[str, Any], configs: tuple[Config, ...]) -> dict[str, Any]:
@@ -221,12 +209,10 @@ def step_report(run, budget: Budget, stop: StopFlag) -> bool:
                                                      precision="int8")
     configs = tuple(cfg for cfg in CONFIGS if cfg.models in estimators)
     path = out / FRAMES_FILE
-    done = _read_done(path)
     # Frames of an earlier report that lacked a configuration (models exported since) are redone.
     pixel_sets = {name for name, key, _ in PIXEL_SETS if key in estimators}
-    done = {k: r for k, r in done.items()
-            if all(cfg.name in r["predictions"] for cfg in configs) and pixel_sets <= set(r["pixels"])}
-    atomic_write_bytes(path, "".join(json.dumps(r) + "\n" for r in done.values()).encode())
+    done = resume_records(path, lambda r: all(cfg.name in r["predictions"] for cfg in configs)
+                          and pixel_sets <= set(r["pixels"]))
     ds = ClearPoseDataset(run.data_root, load_true=True)
     refs = split_refs(run.data_root, resolve_split(run.data_root, "test", c.test_sets))
     with open(path, "a") as f:
