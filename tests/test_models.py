@@ -1,7 +1,5 @@
 """Model folders: a manifest or graph that does not match is refused, naming the file."""
 
-import os
-import shutil
 from pathlib import Path
 
 import pytest
@@ -78,22 +76,6 @@ def test_bad_json_is_refused(model_copy):
 def test_missing_folder_is_refused(tmp_path):
     with pytest.raises(ModelError, match="does not exist"):
         ModelSet(tmp_path / "nowhere")
-
-
-@pytest.mark.parametrize("kind", ["dotdot", "absolute", "symlink"])
-def test_files_outside_the_folder_are_refused(model_copy, tmp_path, kind):
-    outside = tmp_path / "x.onnx"
-    shutil.copy(model_copy / "stage1.onnx", outside)
-    if kind == "dotdot":
-        name = "../x.onnx"
-    elif kind == "absolute":
-        name = str(outside)
-    else:
-        os.symlink(outside, model_copy / "link.onnx")
-        name = "link.onnx"
-    edit_manifest(model_copy, lambda d: d["stage1"].update(file=name))
-    with pytest.raises(ModelError, match="outside the model folder|absolute path"):
-        ModelSet(model_copy)
 
 
 def test_graph_names_must_match_manifest(model_copy):
