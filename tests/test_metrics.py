@@ -547,6 +547,8 @@ def test_format_pixel_metrics():
     assert "RMSE (m)" in text and "| 0.1000 |" in text and "normals" not in text
     with pytest.raises(InputError):
         format_pixel_metrics()
+    labelled = format_pixel_metrics(depth={"raw": d.result(), "completed": d.result()}).splitlines()
+    assert [row.split("|")[1].strip() for row in labelled[2:]] == ["raw", "completed"]
 
 
 def test_accumulator_states_merge_to_the_pooled_metrics():

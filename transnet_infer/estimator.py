@@ -246,15 +246,14 @@ class Estimator:
 
     def _run(self, requests: list[_Request], depth_m, K, timings):
         t0 = time.perf_counter()
-        if requests[0].given_depth is not None and requests[0].given_normals is not None:
-            depth_c = np.stack([r.given_depth for r in requests])
-            normals = np.stack([r.given_normals for r in requests])
-        else:
+        # Maps given by the caller are given for every request of the call, or for none.
+        given_depth, given_normals = requests[0].given_depth is not None, requests[0].given_normals is not None
+        if not (given_depth and given_normals):
             depth_c, normals = self._stage1(requests, depth_m)
-            if requests[0].given_depth is not None:
-                depth_c = np.stack([r.given_depth for r in requests])
-            if requests[0].given_normals is not None:
-                normals = np.stack([r.given_normals for r in requests])
+        if given_depth:
+            depth_c = np.stack([r.given_depth for r in requests])
+        if given_normals:
+            normals = np.stack([r.given_normals for r in requests])
         timings["stage1"] = time.perf_counter() - t0
         return self._stage2(requests, depth_c, normals, K, timings)
 

@@ -746,8 +746,8 @@ class DepthAccumulator:
     @classmethod
     def from_state(cls, state: Mapping[str, Any]) -> DepthAccumulator:
         acc = cls()
-        acc._n, acc._sq, acc._abs, acc._rel = int(state["n"]), float(state["sq"]), float(state["abs"]), float(
-            state["rel"])
+        acc._n, acc._sq, acc._abs, acc._rel = (int(state["n"]), float(state["sq"]), float(state["abs"]),
+                                               float(state["rel"]))
         acc._delta = [int(v) for v in state["delta"]]
         return acc
 
@@ -878,20 +878,29 @@ def format_pose_report(report: PoseReport, keys: Iterable[str] = METRIC_KEYS, di
     return markdown_table(header, rows)
 
 
-def format_pixel_metrics(depth: DepthMetrics | None = None, normals: NormalMetrics | None = None) -> str:
-    """Markdown tables of the depth and/or normal metrics (whichever is given)."""
+def format_pixel_metrics(
+    depth: DepthMetrics | Mapping[str, DepthMetrics] | None = None,
+    normals: NormalMetrics | Mapping[str, NormalMetrics] | None = None,
+) -> str:
+    """Markdown tables of the depth and/or normal metrics (whichever is given).
+
+    Each argument is one result (an unlabelled row) or a mapping ``{row label: result}``.
+    """
+    def rows(given):
+        return given.items() if isinstance(given, Mapping) else [("", given)]
+
     parts = []
     if depth is not None:
         parts.append(markdown_table(
             ["depth", "pixels", "RMSE (m)", "REL", "MAE (m)", "d1.05 %", "d1.10 %", "d1.25 %"],
-            [["", str(depth.n_pixels), f"{depth.rmse_m:.4f}", f"{depth.rel:.4f}", f"{depth.mae_m:.4f}",
-              f"{depth.delta_105:.2f}", f"{depth.delta_110:.2f}", f"{depth.delta_125:.2f}"]],
+            [[label, str(d.n_pixels), f"{d.rmse_m:.4f}", f"{d.rel:.4f}", f"{d.mae_m:.4f}",
+              f"{d.delta_105:.2f}", f"{d.delta_110:.2f}", f"{d.delta_125:.2f}"] for label, d in rows(depth)],
         ))
     if normals is not None:
         parts.append(markdown_table(
             ["normals", "pixels", "RMSE (rad)", "MAE (rad)", "<11.25 %", "<22.5 %", "<30 %"],
-            [["", str(normals.n_pixels), f"{normals.rmse_rad:.4f}", f"{normals.mae_rad:.4f}",
-              f"{normals.under_11_25:.2f}", f"{normals.under_22_5:.2f}", f"{normals.under_30:.2f}"]],
+            [[label, str(n.n_pixels), f"{n.rmse_rad:.4f}", f"{n.mae_rad:.4f}",
+              f"{n.under_11_25:.2f}", f"{n.under_22_5:.2f}", f"{n.under_30:.2f}"] for label, n in rows(normals)],
         ))
     if not parts:
         raise InputError("depth/normals", "give at least one of them")

@@ -37,6 +37,7 @@ from transnet_infer.metrics import (
     NormalAccumulator,
     PoseRecord,
     evaluate_poses,
+    format_pixel_metrics,
     format_pose_report,
     markdown_table,
 )
@@ -161,17 +162,10 @@ def tables(reports: Mapping[str, Any], pixels: Mapping[str, Any]) -> str:
                   markdown_table(["point features", *TABLE1_KEYS],
                                  [_row("RGB, depth, normals, rays", reports[TRANSNET.name], TABLE1_KEYS),
                                   _row("RGB, depth, rays (no normals)", reports[no_normals], TABLE1_KEYS)]), ""]
-    d_raw, d_est, n_est = pixels["depth_raw"], pixels["depth_completed"], pixels["normals"]
     parts += ["Tables 4 and 5: depth inside the instance masks; normals", "",
-              markdown_table(["depth", "pixels", "RMSE (m)", "REL", "MAE (m)", "d1.05 %", "d1.10 %", "d1.25 %"],
-                             [[label, str(d.n_pixels), f"{d.rmse_m:.4f}", f"{d.rel:.4f}", f"{d.mae_m:.4f}",
-                               f"{d.delta_105:.2f}", f"{d.delta_110:.2f}", f"{d.delta_125:.2f}"]
-                              for label, d in (("raw sensor", d_raw), ("completed (stage 1)", d_est))]), "",
-              markdown_table(["normals", "pixels", "RMSE (rad)", "MAE (rad)", "<11.25 deg %", "<22.5 deg %",
-                              "<30 deg %"],
-                             [["estimated (stage 1)", str(n_est.n_pixels), f"{n_est.rmse_rad:.4f}",
-                               f"{n_est.mae_rad:.4f}", f"{n_est.under_11_25:.2f}", f"{n_est.under_22_5:.2f}",
-                               f"{n_est.under_30:.2f}"]]), ""]
+              format_pixel_metrics(depth={"raw sensor": pixels["depth_raw"],
+                                          "completed (stage 1)": pixels["depth_completed"]},
+                                   normals={"estimated (stage 1)": pixels["normals"]}), ""]
     combos = [c for c in CONFIGS if c.features == "full" and c.precision == "fp32" and c.name in reports]
     parts += ["Table 6: stage 2 fed ground-truth (GT) or estimated (EST) depth / normals", "",
               markdown_table(["depth / normals", *TABLE6_KEYS],
