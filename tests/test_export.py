@@ -37,7 +37,7 @@ PROVENANCE = {"trained": False, "data_seed": None, "data": "none (test)", "comma
 
 def _narrow_nets(seed: int = 0) -> tuple[Stage1Net, PointformerNet]:
     torch.manual_seed(seed)
-    stage1 = Stage1Net(DepthNet(4, levels=2, dense_layers=2), NormalNet(4, levels=2))
+    stage1 = Stage1Net(DepthNet(4, levels=2, embed=4), NormalNet(4, levels=2))
     stage2 = PointformerNet(dim=16, blocks=2, heads=2, ffn_mult=2, global_dim=24, decoder_dim=16)
     # Non-trivial BatchNorm statistics, so that folding them into the graph is exercised.
     gen = torch.Generator().manual_seed(seed)

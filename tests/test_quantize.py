@@ -39,7 +39,7 @@ DEPTH_MEAN_M, DEPTH_MAX_M, ANGLE_MEAN_DEG = 0.001, 0.005, 5.0
 
 def _narrow_nets() -> tuple[Stage1Net, PointformerNet]:
     torch.manual_seed(0)
-    stage1 = Stage1Net(DepthNet(4, levels=2, dense_layers=2), NormalNet(4, levels=2))
+    stage1 = Stage1Net(DepthNet(4, levels=2, embed=4), NormalNet(4, levels=2))
     # Trained-like BatchNorm statistics, so that the folded convolutions have varied channel scales
     # (what per-channel weight quantisation is for).
     gen = torch.Generator().manual_seed(0)

@@ -279,6 +279,15 @@ def test_stage2_overfits_and_resumes_exactly(stage2_inputs, tmp_path):
     s2.train_stage2(tmp_path / "b", small, settings, Budget(None), {"test": 1}, {"data": "tiny"})
     assert [r["loss"] for r in read_log(tmp_path / "a" / "log.jsonl")] == \
         [r["loss"] for r in read_log(tmp_path / "b" / "log.jsonl")]
+    # Fine-tuning from a's result starts from its weights: the first loss is a's last level, not a
+    # fresh net's; a checkpoint of another net or other features is refused, naming init.
+    tuned = replace(settings, epochs=1, init=str(tmp_path / "a" / s2.CHECKPOINT_FILE))
+    s2.train_stage2(tmp_path / "c", small, tuned, Budget(None), {"test": 1}, {"data": "tiny"})
+    start = read_log(tmp_path / "c" / "log.jsonl")[0]["loss"]
+    assert start < 0.6 * first, (first, start)
+    for bad in (replace(tuned, net={**TINY_STAGE2, "dim": 16}), replace(tuned, features="no_normals")):
+        with pytest.raises(InputError, match="init"):
+            s2.build_model(bad)
 
 
 class _Subset:

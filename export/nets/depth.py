@@ -1,8 +1,11 @@
 """Depth-completion network of stage 1, after TransCG's DFNet.
 
-An encoder-decoder of dense blocks (BatchNorm, ReLU) on RGB + normalised raw depth. At every
-decoder scale the raw depth, pooled to that scale, is concatenated again, so fine decoder layers
-see the measured depth directly instead of only what survived the bottleneck.
+An encoder-decoder on RGB + normalised raw depth. At every scale the raw depth, pooled to that
+scale, is brought in again, so fine decoder layers see the measured depth directly instead of
+only what survived the bottleneck. With the default widths every feature map has a multiple of
+16 channels (the pooled depth enters through a 1x1 embedding to ``embed`` channels, not as 2 raw
+channels), so onnxruntime runs every convolution and concatenation in its blocked layout
+(docs/MODELS.md, docs/PERFORMANCE.md).
 """
 
 from __future__ import annotations
@@ -11,25 +14,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from export.nets.normals import check_positive_ints, conv_bn_relu
+from export.nets.normals import check_positive_ints, conv_bn_relu, double_conv
 
 _VALID_EPS = 1e-6
-
-
-class _DenseBlock(nn.Module):
-    """``layers`` 3x3 convolutions, each seeing the concatenation of all earlier outputs;
-    a 1x1 convolution fuses everything to ``out_ch``."""
-
-    def __init__(self, in_ch: int, out_ch: int, growth: int, layers: int):
-        super().__init__()
-        self.layers = nn.ModuleList(conv_bn_relu(in_ch + k * growth, growth) for k in range(layers))
-        self.fuse = conv_bn_relu(in_ch + layers * growth, out_ch, kernel=1)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        feats = [x]
-        for layer in self.layers:
-            feats.append(layer(torch.cat(feats, dim=1)))
-        return self.fuse(torch.cat(feats, dim=1))
 
 
 def depth_pyramid(depth: torch.Tensor, levels: int) -> list[torch.Tensor]:
@@ -70,32 +57,29 @@ class DepthNet(nn.Module):
         Channels at full resolution; level k has ``width * 2**k``.
     levels : int
         Number of 2x downsamplings; P must be a multiple of ``2**levels``.
-    dense_layers : int
-        Convolutions per dense block; each adds ``width * 2**k / 2`` channels at level k.
+    embed : int
+        Channels of the embedded depth pyramid at every scale.
     """
 
-    def __init__(self, width: int = 8, levels: int = 4, dense_layers: int = 3):
+    def __init__(self, width: int = 16, levels: int = 3, embed: int = 16):
         super().__init__()
-        check_positive_ints(width=width, levels=levels, dense_layers=dense_layers)
-        self.config = {"width": width, "levels": levels, "dense_layers": dense_layers}
+        check_positive_ints(width=width, levels=levels, embed=embed)
+        self.config = {"width": width, "levels": levels, "embed": embed}
         self.levels = levels
         self.size_multiple = 2**levels
         chans = [width * 2**k for k in range(levels + 1)]
-
-        def dense(in_ch: int, k: int) -> _DenseBlock:
-            return _DenseBlock(in_ch, chans[k], max(chans[k] // 2, 1), dense_layers)
-
+        # depth_pyramid's (mean valid depth, valid fraction) at each scale, to ``embed`` channels.
+        self.embed = nn.ModuleList(conv_bn_relu(2, embed, kernel=1) for _ in range(levels + 1))
         self.stem = conv_bn_relu(4, chans[0])
-        self.enc = nn.ModuleList(dense(chans[k], k) for k in range(levels))
+        self.enc = nn.ModuleList(conv_bn_relu(chans[k], chans[k]) for k in range(levels))
         self.down = nn.ModuleList(conv_bn_relu(chans[k], chans[k + 1], stride=2) for k in range(levels))
-        # +2: the pooled depth and valid fraction of depth_pyramid, at every scale below.
-        self.bottleneck = dense(chans[levels] + 2, levels)
+        self.bottleneck = double_conv(chans[levels] + embed, chans[levels])
         self.up = nn.ModuleList(conv_bn_relu(chans[k + 1], chans[k], kernel=1) for k in range(levels))
-        self.dec = nn.ModuleList(dense(2 * chans[k] + 2, k) for k in range(levels))
+        self.dec = nn.ModuleList(double_conv(2 * chans[k] + embed, chans[k]) for k in range(levels))
         self.head = nn.Sequential(conv_bn_relu(chans[0], chans[0]), nn.Conv2d(chans[0], 1, 1))
 
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
-        pyramid = depth_pyramid(depth, self.levels)
+        pyramid = [embed(level) for embed, level in zip(self.embed, depth_pyramid(depth, self.levels), strict=True)]
         x = self.stem(torch.cat([rgb, depth], dim=1))
         skips = []
         for enc, down in zip(self.enc, self.down, strict=True):

@@ -1,6 +1,6 @@
 """Surface-normal network of stage 1: a U-Net on RGB only, unit normals out.
 
-Also holds the two building blocks the other networks share: ``conv_bn_relu`` and
+Also holds the building blocks the other networks share: ``conv_bn_relu``, ``double_conv`` and
 ``safe_normalize``.
 """
 
@@ -52,7 +52,8 @@ def check_positive_ints(**values: int) -> None:
             raise InputError(name, f"must be a positive integer, got {value}")
 
 
-def _double_conv(in_ch: int, out_ch: int) -> nn.Sequential:
+def double_conv(in_ch: int, out_ch: int) -> nn.Sequential:
+    """Two 3x3 ``conv_bn_relu``, ``in_ch`` -> ``out_ch`` -> ``out_ch``."""
     return nn.Sequential(conv_bn_relu(in_ch, out_ch), conv_bn_relu(out_ch, out_ch))
 
 
@@ -70,17 +71,17 @@ class NormalNet(nn.Module):
         Number of 2x downsamplings; P must be a multiple of ``2**levels``.
     """
 
-    def __init__(self, width: int = 12, levels: int = 4):
+    def __init__(self, width: int = 16, levels: int = 3):
         super().__init__()
         check_positive_ints(width=width, levels=levels)
         self.config = {"width": width, "levels": levels}
         self.size_multiple = 2**levels
         chans = [width * 2**k for k in range(levels + 1)]
         self.enc = nn.ModuleList(
-            [_double_conv(3, chans[0])] + [_double_conv(chans[k], chans[k + 1]) for k in range(levels)]
+            [double_conv(3, chans[0])] + [double_conv(chans[k], chans[k + 1]) for k in range(levels)]
         )
         self.up = nn.ModuleList(conv_bn_relu(chans[k + 1], chans[k], kernel=1) for k in range(levels))
-        self.dec = nn.ModuleList(_double_conv(2 * chans[k], chans[k]) for k in range(levels))
+        self.dec = nn.ModuleList(double_conv(2 * chans[k], chans[k]) for k in range(levels))
         self.head = nn.Conv2d(chans[0], 3, 1)
 
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:

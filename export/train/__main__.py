@@ -31,6 +31,7 @@ _HELP = {
     "stage2_views": "augmented crops per training instance precomputed for stage 2",
     "features": f"stage-2 point features: {', '.join(FEATURE_SETS)}",
     "stage2_net": 'PointformerNet arguments as JSON, e.g. \'{"dim": 64}\'',
+    "stage2_init": "stage2.pt of an earlier run to fine-tune from (default: fresh weights)",
 }
 
 
@@ -56,8 +57,9 @@ def _parser() -> argparse.ArgumentParser:
             p.add_argument(flag, choices=tuple(FEATURE_SETS), default=None, help=help_text)
         elif f.name == "augment":
             p.add_argument(flag, type=lambda s: bool(int(s)), default=None, help=help_text)
-        elif f.name in ("data_root", "depth_width", "normals_width"):
-            p.add_argument(flag, type=str if f.name == "data_root" else int, default=None, help=help_text)
+        elif f.name in ("data_root", "stage2_init", "depth_width", "normals_width"):
+            p.add_argument(flag, type=str if f.name in ("data_root", "stage2_init") else int, default=None,
+                           help=help_text)
         else:
             p.add_argument(flag, type=type(default), default=None, help=help_text)
     return p

@@ -108,6 +108,7 @@ class RecipeConfig:
     depth_width: int | None = None
     normals_width: int | None = None
     stage2_net: Mapping[str, int] | None = None
+    stage2_init: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return json.loads(json.dumps(asdict(self)))
@@ -308,7 +309,7 @@ def step_stage1(run: Run, budget: Budget, stop: StopFlag, max_steps: int | None 
 def _stage2_settings(c: RecipeConfig) -> s2.Stage2Settings:
     return s2.Stage2Settings(epochs=c.stage2_epochs, batch_size=c.stage2_batch, lr=c.stage2_lr,
                              num_points=c.num_points, features=c.features, net=c.stage2_net, seed=c.seed,
-                             checkpoint_every=c.checkpoint_every)
+                             checkpoint_every=c.checkpoint_every, init=c.stage2_init)
 
 
 def step_stage2(run: Run, budget: Budget, stop: StopFlag, max_steps: int | None = None) -> bool:

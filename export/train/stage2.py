@@ -32,7 +32,7 @@ from torch import nn
 
 from export.losses import Stage2Prediction, Stage2Target, stage2_loss
 from export.nets import PointformerNet
-from export.to_onnx import save_checkpoint
+from export.to_onnx import load_checkpoint, save_checkpoint
 from export.train.data import InstanceWindow, NormConstants, PatchDataset
 from export.train.loop import (
     DONE_FILE,
@@ -269,6 +269,9 @@ class Stage2Settings:
         ``PointformerNet`` arguments (empty: its defaults).
     seed : int
     checkpoint_every : int
+    init : str or None
+        ``stage2.pt`` of an earlier training whose weights start this one (fine-tuning, e.g.
+        after stage 1 changed); its net and point features must be this training's.
     """
 
     epochs: int = 30
@@ -281,6 +284,7 @@ class Stage2Settings:
     net: Mapping[str, int] | None = None
     seed: int = 0
     checkpoint_every: int = 100
+    init: str | None = None
 
     def __post_init__(self):
         if self.features not in FEATURE_SETS:
@@ -295,8 +299,19 @@ class Stage2Settings:
 
 
 def build_model(settings: Stage2Settings) -> MaskedStage2:
+    """A fresh model, or one holding the weights of ``settings.init``."""
     torch.manual_seed(settings.seed)
-    return MaskedStage2(PointformerNet(**dict(settings.net or {})), FEATURE_SETS[settings.features])
+    model = MaskedStage2(PointformerNet(**dict(settings.net or {})), FEATURE_SETS[settings.features])
+    if settings.init is not None:
+        start, provenance = load_checkpoint(settings.init, "stage2")
+        if start.config != model.net.config:
+            raise InputError("init", f"{settings.init} holds a net {start.config}, this training builds "
+                                     f"{model.net.config}")
+        if tuple(provenance.get("active_features", ())) != tuple(model.active):
+            raise InputError("init", f"{settings.init} was trained on features {provenance.get('active_features')}, "
+                                     f"this training uses {list(model.active)}")
+        model.net.load_state_dict(start.state_dict())
+    return model
 
 
 def stage2_step_loss(model: nn.Module, batch):
