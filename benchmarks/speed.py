@@ -28,6 +28,13 @@ and the rate reached, as a fraction of what onnxruntime and numpy reach on a 204
 product here; ``import transnet_infer`` and ``Estimator()`` times; ``transnet-infer predict``
 frames/s at 1 and 2 workers; and, with ``--memory-frames``, RSS over that many consecutive frames
 in a process without torch.
+
+``--pin-malloc`` fixes glibc malloc's mmap and trim thresholds (``mallopt``) before the pipelines
+are built. By default glibc returns large freed blocks to the OS and adapts the thresholds as it
+goes, so a pipeline that allocates and frees tens of MB a call (torch eager's attention maps) may
+fault those pages in again on every call, depending on the process's allocation history; the
+torch column then moves by a quarter between otherwise equal runs (docs/PERFORMANCE.md).
+onnxruntime allocates from its own arena and is not affected.
 """
 
 from __future__ import annotations
@@ -35,6 +42,8 @@ from __future__ import annotations
 import argparse
 import contextlib
 import copy
+import ctypes
+import ctypes.util
 import importlib.metadata
 import json
 import os
@@ -66,6 +75,10 @@ WARMUP = 2
 PARITY_ATOL = 1e-3
 # Calibration patches of an int8 graph made for timing only.
 INT8_PATCHES = 12  # every instance of the example scene
+# mallopt parameters (glibc malloc.h) and the values --pin-malloc gives them: blocks up to 32 MiB
+# (glibc's largest mmap threshold) come from the heap, and freed heap is kept up to 1 GiB.
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+PINNED_MALLOC = {M_TRIM_THRESHOLD: 1 << 30, M_MMAP_THRESHOLD: 32 << 20}
 
 
 # ---------------------------------------------------------------- frames and statistics
@@ -229,6 +242,18 @@ def check_parity(onnx_est, torch_est, frame: BenchFrame) -> float:
         raise SystemExit(f"error: torch and ONNX disagree by {diff:.2g} on the first frame: the checkpoints are "
                          f"not the weights of {onnx_est.model_dir}")
     return diff
+
+
+def pin_malloc() -> dict[str, int]:
+    """Fix glibc's malloc thresholds in this process (``--pin-malloc``); returns what was set."""
+    name = ctypes.util.find_library("c")
+    libc = ctypes.CDLL(name) if name else None
+    if libc is None or not hasattr(libc, "mallopt"):
+        raise SystemExit("error: --pin-malloc needs glibc's mallopt, which this C library lacks")
+    for param, value in PINNED_MALLOC.items():
+        if libc.mallopt(param, value) != 1:
+            raise SystemExit(f"error: mallopt({param}, {value}) was refused")
+    return {"M_TRIM_THRESHOLD": PINNED_MALLOC[M_TRIM_THRESHOLD], "M_MMAP_THRESHOLD": PINNED_MALLOC[M_MMAP_THRESHOLD]}
 
 
 # ---------------------------------------------------------------- timing the pipelines
@@ -499,7 +524,7 @@ def _ms(s: Mapping[str, float]) -> str:
 def report(r: Mapping) -> str:
     """The printed tables."""
     lines = [f"machine: {r['machine']}", f"models: {r['models']} precision {r['precision']}, threads {r['threads']}, "
-             f"repeats {r['repeats']}", "",
+             f"repeats {r['repeats']}", f"malloc thresholds: {r['pinned_malloc'] or 'glibc defaults'}", "",
              "time per call, ms: median [quartiles] (min-max)"]
     for n, per in r["frames"].items():
         for name, res in per.items():
@@ -569,6 +594,8 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--checkpoint-stage2", type=Path)
     p.add_argument("--seed", type=int, default=0, help="initialisation seed of the nets without checkpoints")
     p.add_argument("--no-torch", action="store_true", help="skip the torch pipeline")
+    p.add_argument("--pin-malloc", action="store_true",
+                   help="fix glibc malloc's mmap/trim thresholds first (steadier torch timings; see above)")
     p.add_argument("--skip", default="", help="comma-separated parts to skip: startup, predict")
     p.add_argument("--predict-scenes", type=int, default=4, help="example scenes (3 frames each) for predict")
     p.add_argument("--memory-frames", type=int, default=0, help="also measure RSS over this many frames (e.g. 1000)")
@@ -608,6 +635,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.soak_child:
         print(json.dumps(soak(str(args.models), args.precision, args.threads, args.memory_frames)))
         return 0
+    malloc = pin_malloc() if args.pin_malloc else None
     from transnet_infer.estimator import Estimator
 
     threads = args.threads or len(os.sched_getaffinity(0))
@@ -619,7 +647,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         pipelines = {"onnx": onnx_est}
         frames = bench_frames()
         result = {"machine": machine(), "models": str(folder), "precision": args.precision, "threads": threads,
-                  "repeats": args.repeats}
+                  "repeats": args.repeats, "pinned_malloc": malloc}
         if s1 is not None:
             import torch
 
