@@ -234,3 +234,28 @@ def test_stage2_sees_the_category():
         a = stage2(points, xyz, torch.eye(6)[[0]])
         b = stage2(points, xyz, torch.eye(6)[[3]])
     assert (a[5] - b[5]).abs().max() > 1e-5
+
+
+# onnxruntime's CPU kernels block channels by 16 (AVX-512; 8 with AVX2). A convolution with more
+# input channels than a block runs blocked only if they are a multiple of it, and a concatenation
+# only if every part is (docs/PERFORMANCE.md). The first stage-1 design broke this and ran at a third
+# of the machine's matrix-product rate; the current one runs at 84 %.
+NCHWC_BLOCK = 16
+
+
+def test_shipped_stage1_keeps_every_channel_count_blocked():
+    from onnx import shape_inference
+
+    from transnet_infer.models import default_model_dir, load_manifest
+
+    folder = default_model_dir()
+    model = shape_inference.infer_shapes(onnx.load(str(folder / load_manifest(folder).stage1.file)))
+    weights = {t.name: list(t.dims) for t in model.graph.initializer}
+    channels = {v.name: v.type.tensor_type.shape.dim[1].dim_value
+                for v in [*model.graph.value_info, *model.graph.input] if len(v.type.tensor_type.shape.dim) == 4}
+    convs = [weights[n.input[1]][1] for n in model.graph.node if n.op_type == "Conv"]
+    assert len(convs) > 30 and max(convs) > NCHWC_BLOCK
+    assert all(c < NCHWC_BLOCK or c % NCHWC_BLOCK == 0 for c in convs), sorted(set(convs))
+    concats = [[channels[i] for i in n.input] for n in model.graph.node if n.op_type == "Concat"]
+    wide = [parts for parts in concats if sum(parts) >= NCHWC_BLOCK]
+    assert wide and all(c > 0 and c % NCHWC_BLOCK == 0 for parts in wide for c in parts), wide
