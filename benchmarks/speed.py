@@ -75,10 +75,9 @@ WARMUP = 2
 PARITY_ATOL = 1e-3
 # Calibration patches of an int8 graph made for timing only.
 INT8_PATCHES = 12  # every instance of the example scene
-# mallopt parameters (glibc malloc.h) and the values --pin-malloc gives them: blocks up to 32 MiB
-# (glibc's largest mmap threshold) come from the heap, and freed heap is kept up to 1 GiB.
-M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
-PINNED_MALLOC = {M_TRIM_THRESHOLD: 1 << 30, M_MMAP_THRESHOLD: 32 << 20}
+# mallopt parameters (glibc malloc.h: name -> (number, value --pin-malloc gives it)): blocks up to
+# 32 MiB (glibc's largest mmap threshold) come from the heap, and freed heap is kept up to 1 GiB.
+PINNED_MALLOC = {"M_TRIM_THRESHOLD": (-1, 1 << 30), "M_MMAP_THRESHOLD": (-3, 32 << 20)}
 
 
 # ---------------------------------------------------------------- frames and statistics
@@ -250,10 +249,10 @@ def pin_malloc() -> dict[str, int]:
     libc = ctypes.CDLL(name) if name else None
     if libc is None or not hasattr(libc, "mallopt"):
         raise SystemExit("error: --pin-malloc needs glibc's mallopt, which this C library lacks")
-    for param, value in PINNED_MALLOC.items():
-        if libc.mallopt(param, value) != 1:
+    for param, (number, value) in PINNED_MALLOC.items():
+        if libc.mallopt(number, value) != 1:
             raise SystemExit(f"error: mallopt({param}, {value}) was refused")
-    return {"M_TRIM_THRESHOLD": PINNED_MALLOC[M_TRIM_THRESHOLD], "M_MMAP_THRESHOLD": PINNED_MALLOC[M_MMAP_THRESHOLD]}
+    return {param: value for param, (_, value) in PINNED_MALLOC.items()}
 
 
 # ---------------------------------------------------------------- timing the pipelines

@@ -57,9 +57,10 @@ def _parser() -> argparse.ArgumentParser:
             p.add_argument(flag, choices=tuple(FEATURE_SETS), default=None, help=help_text)
         elif f.name == "augment":
             p.add_argument(flag, type=lambda s: bool(int(s)), default=None, help=help_text)
-        elif f.name in ("data_root", "stage2_init", "depth_width", "normals_width"):
-            p.add_argument(flag, type=str if f.name in ("data_root", "stage2_init") else int, default=None,
-                           help=help_text)
+        elif f.name in ("data_root", "stage2_init"):
+            p.add_argument(flag, type=str, default=None, help=help_text)
+        elif f.name in ("depth_width", "normals_width"):
+            p.add_argument(flag, type=int, default=None, help=help_text)
         else:
             p.add_argument(flag, type=type(default), default=None, help=help_text)
     return p
