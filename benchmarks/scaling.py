@@ -33,9 +33,9 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from transnet_infer.cli.output import PredictionsFile  # noqa: E402
-from transnet_infer.cli.predict import PredictOptions, run_predict  # noqa: E402
-from transnet_infer.cli.ray_engine import RayOptions, predict_dataset_ray, ray_session  # noqa: E402
+from transnet_infer.batch import RayOptions, predict_dataset  # noqa: E402
+from transnet_infer.batch.output import PredictionsFile  # noqa: E402
+from transnet_infer.batch.ray import ray_session  # noqa: E402
 
 EXAMPLE = REPO / "examples" / "synthetic_scene"
 EXAMPLE_SCENE = EXAMPLE / "test" / "scene_00000"
@@ -64,13 +64,13 @@ def timed(run: Callable[[], int]) -> float:
 
 
 def local(input: Path, out: Path, workers: int) -> int:
-    opts = PredictOptions(input=input, out=out, overwrite=True, threads=1, workers=workers)
-    return run_predict(opts, io.StringIO(), io.StringIO())
+    return predict_dataset(input, out, overwrite=True, threads=1, workers=workers, out_stream=io.StringIO(),
+                           err_stream=io.StringIO())
 
 
 def on_ray(input: Path, out: Path, actors: int) -> int:
-    return predict_dataset_ray(input, out, overwrite=True, threads=1, actors=actors, batch_size=BATCH_SIZE,
-                               ray_initialized=True, out_stream=io.StringIO(), err_stream=io.StringIO())
+    return predict_dataset(input, out, engine="ray", overwrite=True, threads=1, actors=actors, batch_size=BATCH_SIZE,
+                           ray_initialized=True, out_stream=io.StringIO(), err_stream=io.StringIO())
 
 
 def import_ray_seconds() -> float:
@@ -87,8 +87,8 @@ def frame_bytes(out: Path, frames: int) -> dict[str, float]:
     lines = (out / "predictions.jsonl").read_bytes().splitlines(keepends=True)
     assert len(lines) == frames
     vis_out = out.parent / "vis_probe"
-    run_predict(PredictOptions(input=EXAMPLE, out=vis_out, overwrite=True, vis=True, threads=1),
-                io.StringIO(), io.StringIO())
+    predict_dataset(EXAMPLE, vis_out, overwrite=True, vis=True, threads=1, out_stream=io.StringIO(),
+                    err_stream=io.StringIO())
     vis = [p.stat().st_size for p in (vis_out / "vis").rglob("*.png")]
     return {"input_read": statistics.mean(inputs) + metadata_share, "line_returned": statistics.mean(map(len, lines)),
             "vis_written": statistics.mean(vis)}

@@ -110,7 +110,7 @@ def disc_label(shape: tuple[int, int], n: int, radius: float = DISC_RADIUS_PX) -
 def bench_frames(counts: Sequence[int] = INSTANCE_COUNTS) -> dict[int, BenchFrame]:
     """The example scene's first frame with ``n`` synthesised instances, for each n in counts."""
     from transnet_infer.categories import CATEGORIES
-    from transnet_infer.datasets import ClearPoseDataset
+    from transnet_infer.io import ClearPoseDataset
 
     dataset = ClearPoseDataset(EXAMPLE, load_true=False)
     frame = dataset.load(dataset.refs()[0])

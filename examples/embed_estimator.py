@@ -14,7 +14,7 @@ import sys
 import time
 
 from transnet_infer import Estimator, TransNetError
-from transnet_infer.datasets.folder import FolderDataset
+from transnet_infer.io.folder import FolderDataset
 
 
 def main(argv=None) -> int:

@@ -25,7 +25,8 @@ import sys
 
 import numpy as np
 
-from transnet_infer import Estimator, InputError, TransNetError, imageio
+from transnet_infer import Estimator, InputError, TransNetError
+from transnet_infer.io import images as imageio
 
 
 def intrinsics_from_json(path: str) -> tuple[np.ndarray, float | None]:

@@ -70,7 +70,7 @@ def calibration_feeds(
     Parameters
     ----------
     root : path
-        Dataset root, set or scene (read with ``transnet_infer.datasets.ClearPoseDataset``).
+        Dataset root, set or scene (read with ``transnet_infer.io.ClearPoseDataset``).
     model_dir : path
         The fp32 model folder whose manifest fixes patch size and normalisation.
     patches : int
@@ -92,8 +92,8 @@ def calibration_feeds(
     InputError
         If ``patches`` is not positive or the dataset holds fewer estimable instances.
     """
-    from transnet_infer.datasets import ClearPoseDataset
     from transnet_infer.estimator import Estimator
+    from transnet_infer.io import ClearPoseDataset
 
     if isinstance(patches, bool) or not isinstance(patches, int) or patches < 1:
         raise InputError("patches", f"must be a positive integer, got {patches!r}")
@@ -244,7 +244,7 @@ def stage1_metrics(
     Every annotated instance of every frame is cropped and normalised with the runtime's functions
     (as ``Estimator.estimate`` does), run through the ``precision`` graph and denormalised; the
     ground-truth depth and normals are resampled to the same patch (nearest) and scored inside
-    the instance's patch mask with ``transnet_infer.metrics`` (SPEC 5 definitions, pooled over
+    the instance's patch mask with ``transnet_infer.evaluation`` (SPEC 5 definitions, pooled over
     patches: an image pixel counts once per patch sample, so this is for comparing graphs, not
     for reporting against the paper).
 
@@ -255,9 +255,9 @@ def stage1_metrics(
     """
     import cv2
 
-    from transnet_infer import crop, normalize
-    from transnet_infer.datasets import ClearPoseDataset
-    from transnet_infer.metrics import DepthAccumulator, NormalAccumulator
+    from transnet_infer.pipeline import crop, normalize
+    from transnet_infer.evaluation import DepthAccumulator, NormalAccumulator
+    from transnet_infer.io import ClearPoseDataset
 
     models = ModelSet(model_dir, threads=threads, precision=precision)
     m = models.manifest

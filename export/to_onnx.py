@@ -337,7 +337,7 @@ def _parse_args(argv: Sequence[str]) -> argparse.Namespace:
 
 def _mean_sizes(args: argparse.Namespace) -> tuple[dict[str, list[float]], str]:
     if args.dataset is not None:
-        from transnet_infer.datasets import category_mean_sizes
+        from transnet_infer.io import category_mean_sizes
 
         sizes = category_mean_sizes(args.dataset)
         return {k: [float(x) for x in v] for k, v in sizes.items()}, f"meshes of {args.dataset}"

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from transnet_infer import imageio
-from transnet_infer.datasets import ClearPoseDataset
+from transnet_infer.io import ClearPoseDataset
+from transnet_infer.io import images as imageio
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "examples" / "synthetic_scene"

@@ -22,7 +22,7 @@ _LAZY = {
     "FrameEstimate": "results",
     "InstanceEstimate": "results",
     "SkippedInstance": "results",
-    "rotation_from_axes": "rotation",
+    "rotation_from_axes": "pipeline.rotation",
     "Manifest": "models",
     "default_model_dir": "models",
 }
@@ -47,8 +47,8 @@ __all__ = [
 if TYPE_CHECKING:
     from .estimator import Estimator
     from .models import Manifest, default_model_dir
+    from .pipeline.rotation import rotation_from_axes
     from .results import FrameEstimate, InstanceEstimate, SkippedInstance
-    from .rotation import rotation_from_axes
 
 
 def __getattr__(name: str):

@@ -8,7 +8,8 @@ import cv2
 import numpy as np
 
 from .categories import CATEGORIES
-from .results import CORNER_SIGNS, InstanceEstimate
+from .geometry import CORNER_SIGNS, project
+from .results import InstanceEstimate
 
 # RGB colours per category id, picked to stay distinct on glass-over-table images.
 CATEGORY_COLOURS = {
@@ -25,17 +26,6 @@ AXIS_COLOURS = ((255, 0, 0), (0, 255, 0), (0, 0, 255))  # x red, y green, z blue
 BOX_EDGES = tuple(
     (a, b) for a in range(8) for b in range(a + 1, 8) if np.count_nonzero(CORNER_SIGNS[a] != CORNER_SIGNS[b]) == 1
 )
-
-
-def project_points(K: np.ndarray, P: np.ndarray) -> np.ndarray:
-    """Pixel coordinates (n, 2) of camera-frame points (n, 3); points behind the camera get NaN."""
-    P = np.asarray(P, dtype=np.float64)
-    z = P[:, 2]
-    uvw = P @ np.asarray(K, dtype=np.float64).T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = uvw[:, :2] / uvw[:, 2:3]
-    uv[z <= 1e-6] = np.nan
-    return uv
 
 
 def _line(img: np.ndarray, a: np.ndarray, b: np.ndarray, colour, thickness: int) -> None:
@@ -62,11 +52,11 @@ def draw_estimates(
         colour = CATEGORY_COLOURS.get(ids.get(e.category, 0), (255, 255, 255))
         if e.category not in seen:
             seen.append(e.category)
-        uv = project_points(K, e.corners)
+        uv = np.stack(project(K, e.corners), axis=-1)
         for a, b in BOX_EDGES:
             _line(out, uv[a], uv[b], colour, thickness)
         ends = e.t[:, None] + e.R * (e.size / 2)  # column k: the centre moved to face k
-        axes_uv = project_points(K, np.vstack([e.t[None], ends.T]))
+        axes_uv = np.stack(project(K, np.vstack([e.t[None], ends.T])), axis=-1)
         for k in range(3):
             _line(out, axes_uv[0], axes_uv[k + 1], AXIS_COLOURS[k], thickness)
     if legend and seen:

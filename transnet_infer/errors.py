@@ -5,6 +5,10 @@ Every message names the argument, file or field that was wrong and what was wron
 
 from __future__ import annotations
 
+# Exit status of every command (docs/CLI.md): success; some frame (predict) or verification
+# (check) failed; usage or setup error; interrupted (128 + SIGINT).
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+
 
 class TransNetError(Exception):
     """Base class of every error raised by transnet_infer."""

@@ -10,9 +10,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from . import camera, crop, normalize, points, rotation
 from .errors import InputError, ModelError
 from .models import Category, Manifest, ModelSet
+from .pipeline import camera, crop, normalize, points, rotation
 from .results import FrameEstimate, InstanceEstimate, InstancePatches, SkippedInstance
 
 # A predicted extent below this is clamped: a box must have a volume, and no object of the six

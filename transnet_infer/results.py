@@ -8,29 +8,7 @@ from typing import Any
 
 import numpy as np
 
-# Signs of the 8 box corners in the object frame, x varying slowest: corner k has signs
-# ((k >> 2) & 1, (k >> 1) & 1, k & 1) mapped 0 -> -, 1 -> +.
-CORNER_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
-
-
-def box_corners(R: np.ndarray, t: np.ndarray, size: np.ndarray) -> np.ndarray:
-    """Corners of the oriented box of a pose and size, in the camera frame.
-
-    Parameters
-    ----------
-    R : (3, 3) array
-        Object-to-camera rotation.
-    t : (3,) array
-        Box centre in the camera frame, metres.
-    size : (3,) array
-        Full extents (sx, sy, sz), metres.
-
-    Returns
-    -------
-    (8, 3) array
-        Corner k is ``R @ (CORNER_SIGNS[k] * size / 2) + t``.
-    """
-    return (CORNER_SIGNS * (np.asarray(size, dtype=np.float64) / 2)) @ np.asarray(R).T + np.asarray(t)
+from .geometry import box_corners
 
 
 def _frozen(a: Any, shape: tuple[int, ...]) -> np.ndarray:

@@ -3,7 +3,7 @@
 - colour jitter (brightness, contrast, saturation, hue) on the RGB patch;
 - mask noise (erosion, dilation, holes), as an instance segmenter's masks have, applied to the
   mask that places the crop and from which points are sampled, never to the loss mask;
-- crop jitter: the ``jitter`` argument of ``transnet_infer.crop.box_from_mask``;
+- crop jitter: the ``jitter`` argument of ``transnet_infer.pipeline.crop.box_from_mask``;
 - raw-depth dropout: extra elliptic holes in the sensor depth;
 - image degradation: Gaussian blur and pixel noise, so that patches upsampled from low-resolution
   renders and sharp, noisy camera images look alike to the networks.

@@ -32,10 +32,11 @@ import torch
 from export.to_onnx import DEFAULT_DEPTH_NORM, DEFAULT_RGB_MEAN, DEFAULT_RGB_STD
 from export.train.augment import AugmentConfig, color_jitter, crop_jitter, degrade, depth_dropout, mask_noise
 from export.train.loop import Budget, atomic_write_bytes, atomic_write_json, read_json
-from transnet_infer import camera, imageio, normalize
-from transnet_infer.crop import CropBox, box_from_mask, crop_instance, crop_patch
-from transnet_infer.datasets import ClearPoseDataset, FrameRef, read_objects_csv
 from transnet_infer.errors import DatasetError, InputError
+from transnet_infer.io import ClearPoseDataset, FrameRef, read_objects_csv
+from transnet_infer.io import images as imageio
+from transnet_infer.pipeline import camera, normalize
+from transnet_infer.pipeline.crop import CropBox, box_from_mask, crop_instance, crop_patch
 
 SPLITS_FILE = "splits.json"
 CACHE_FORMAT = "export.train.instance_cache/1"

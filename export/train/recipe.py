@@ -56,8 +56,8 @@ from export.train.loop import (
 )
 from export.train.report import step_report
 from transnet_infer.categories import CATEGORIES
-from transnet_infer.datasets import ClearPoseDataset, category_mean_sizes
 from transnet_infer.errors import DatasetError, InputError
+from transnet_infer.io import ClearPoseDataset, category_mean_sizes
 
 STEPS = ("data", "stage1", "stage2", "export", "eval", "report", "all")
 CONFIG_FILE = "config.json"
@@ -360,7 +360,7 @@ def step_export(run: Run, budget: Budget, stop: StopFlag) -> bool:
 def step_eval(run: Run, budget: Budget, stop: StopFlag) -> bool:
     """Estimator over the test split -> predictions.jsonl (resumable), then the pose report."""
     from transnet_infer.estimator import Estimator
-    from transnet_infer.metrics import PoseRecord, evaluate_poses
+    from transnet_infer.evaluation import PoseRecord, evaluate_poses
 
     c = run.config
     out = run.variant("eval")

@@ -29,10 +29,8 @@ import numpy as np
 
 from export.train.data import resolve_split, split_refs
 from export.train.loop import Budget, StopFlag, atomic_write_json, log, resume_records
-from transnet_infer import crop
-from transnet_infer.datasets import ClearPoseDataset
 from transnet_infer.errors import InputError
-from transnet_infer.metrics import (
+from transnet_infer.evaluation import (
     DepthAccumulator,
     NormalAccumulator,
     PoseRecord,
@@ -41,6 +39,8 @@ from transnet_infer.metrics import (
     format_pose_report,
     markdown_table,
 )
+from transnet_infer.io import ClearPoseDataset
+from transnet_infer.pipeline import crop
 
 FRAMES_FILE = "frames.jsonl"
 TABLE1_KEYS = ("3D25", "3D50", "3D75", "3D25_nocs", "3D50_nocs", "3D75_nocs",
@@ -186,7 +186,7 @@ def tables(reports: Mapping[str, Any], pixels: Mapping[str, Any]) -> str:
 
 def step_report(run, budget: Budget, stop: StopFlag) -> bool:
     """Run the report over the run's test split (resumable); False when it stopped early."""
-    from transnet_infer.cli.evaluate import write_plots
+    from transnet_infer.evaluation.plots import write_plots
     from transnet_infer.estimator import Estimator
 
     c = run.config

@@ -35,8 +35,8 @@ from export.train.loop import (
     run_loop,
     step_decay,
 )
-from transnet_infer import normalize
 from transnet_infer.errors import InputError, ModelError
+from transnet_infer.pipeline import normalize
 
 NETS = ("depth", "normals")
 NET_FILE = "net.pt"
@@ -111,7 +111,7 @@ def build_optimizer(net: nn.Module, settings: Stage1Settings, total_steps: int):
 
 
 def denormalize(out: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
-    """Torch form of ``transnet_infer.normalize.denormalize_depth`` (differentiable):
+    """Torch form of ``transnet_infer.pipeline.normalize.denormalize_depth`` (differentiable):
     ``lo' + out * (hi' - lo')`` with per-patch (B,) constants, out (B, 1, P, P)."""
     lo = lo.to(out.dtype).view(-1, 1, 1, 1)
     hi = hi.to(out.dtype).view(-1, 1, 1, 1)

@@ -47,9 +47,9 @@ from export.train.loop import (
 )
 from export.train.stage1 import predict_stage1
 from transnet_infer.categories import BY_NAME, CATEGORIES
-from transnet_infer.crop import CropBox
 from transnet_infer.errors import InputError
-from transnet_infer.points import POINT_FEATURES, point_cloud, sample_indices, translation_prior
+from transnet_infer.pipeline.crop import CropBox
+from transnet_infer.pipeline.points import POINT_FEATURES, point_cloud, sample_indices, translation_prior
 
 FEATURE_SETS: Mapping[str, tuple[str, ...]] = {
     "full": POINT_FEATURES,

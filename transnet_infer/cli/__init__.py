@@ -13,8 +13,6 @@ from pathlib import Path
 
 from .. import __version__
 
-EXIT_USAGE = 2
-
 
 def _positive_int(text: str) -> int:
     try:
@@ -123,35 +121,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _ray_options(parser: argparse.ArgumentParser, args: argparse.Namespace):
-    """The RayOptions of ``predict --engine ray`` (None for the local engine); usage errors exit 2."""
-    ray_only = [name for name, value in (("--address", args.address), ("--actors", args.actors),
-                                         ("--batch-size", args.batch_size)) if value is not None]
-    if args.engine != "ray":
-        if ray_only:
-            parser.error(f"{', '.join(ray_only)}: only with --engine ray")
-        return None
-    if args.workers != 1:
-        parser.error("--workers: the local engine's; with --engine ray use --actors")
-    from .ray_engine import DEFAULT_BATCH_SIZE, RayOptions
-
-    return RayOptions(address=args.address, actors=args.actors,
-                      batch_size=args.batch_size if args.batch_size is not None else DEFAULT_BATCH_SIZE)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``transnet-infer``; returns the exit status."""
     parser = build_parser()
     args = parser.parse_args(sys.argv[1:] if argv is None else list(argv))
     if args.command == "predict":
-        from .predict import PredictOptions, run_predict
+        from .predict import run
 
-        return run_predict(PredictOptions(
-            input=args.input, out=args.out, vis=args.vis, bop=args.bop, overwrite=args.overwrite,
-            fail_fast=args.fail_fast, models=args.models, providers=args.providers, threads=args.threads,
-            num_points=args.num_points, seed=args.seed, precision=args.precision, workers=args.workers,
-            progress=sys.stdout.isatty() and not args.no_progress, ray=_ray_options(parser, args),
-        ))
+        return run(parser, args)
     if args.command == "eval":
         from .evaluate import run_eval
 

@@ -15,9 +15,9 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from ..errors import DatasetError, TransNetError
+from ..errors import EXIT_FAILED, EXIT_OK, EXIT_USAGE, DatasetError, TransNetError
+from ..geometry import rotation_problem
 
-EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 EXAMPLES_DIR = "examples"
 # Bounds of the check, per instance. Translation: the distance of box centres.
 MAX_TRANSLATION_CM = 10.0
@@ -50,19 +50,6 @@ def find_example_dataset(examples: Path) -> Path:
     return found[0].parent
 
 
-def _rotation_problem(R) -> str | None:
-    import numpy as np
-
-    R = np.asarray(R, dtype=np.float64)
-    if R.shape != (3, 3) or not np.isfinite(R).all():
-        return "R is not a finite 3 x 3 matrix"
-    orth = float(np.abs(R @ R.T - np.eye(3)).max())
-    det = float(np.linalg.det(R))
-    if orth > ROTATION_TOLERANCE or abs(det - 1.0) > ROTATION_TOLERANCE:
-        return f"R is not a proper rotation (max |R R^T - I| = {orth:.2g}, det = {det:.8f})"
-    return None
-
-
 def verify(lines: list[dict[str, Any]], truth: list[dict[str, Any]]) -> tuple[list[dict[str, Any]], list[str]]:
     """Per-instance errors of predictions against ground truth, and the problems found.
 
@@ -75,7 +62,7 @@ def verify(lines: list[dict[str, Any]], truth: list[dict[str, Any]]) -> tuple[li
     """
     import numpy as np
 
-    from .. import metrics
+    from .. import evaluation as metrics
 
     problems = [f"{r['frame']}: {r['error']}" for r in lines if "error" in r]
     predicted = {(r["frame"], o["object_id"]): o for r in lines for o in r.get("objects", ())}
@@ -84,9 +71,9 @@ def verify(lines: list[dict[str, Any]], truth: list[dict[str, Any]]) -> tuple[li
         if not np.isfinite(values).all():
             problems.append(f"{frame} #{object_id}: non-finite numbers")
             continue
-        problem = _rotation_problem(o["R"])
+        problem = rotation_problem(o["R"], ROTATION_TOLERANCE)
         if problem:
-            problems.append(f"{frame} #{object_id}: {problem}")
+            problems.append(f"{frame} #{object_id}: R {problem}")
     rows = []
     for g in truth:
         key = (g["frame"], g["object_id"])
@@ -94,8 +81,9 @@ def verify(lines: list[dict[str, Any]], truth: list[dict[str, Any]]) -> tuple[li
         if o is None:
             problems.append(f"{g['frame']} #{g['object_id']} ({g['category']}): no estimate")
             continue
-        if not np.isfinite(np.concatenate([np.ravel(o["R"]), o["t"], o["size"]])).all() or _rotation_problem(o["R"]):
-            continue
+        values = np.concatenate([np.ravel(o["R"]), o["t"], o["size"]])
+        if not np.isfinite(values).all() or rotation_problem(o["R"], ROTATION_TOLERANCE):
+            continue  # reported above
         symmetry = metrics.symmetry_of(g["category"])
         row = {
             "frame": g["frame"], "object_id": g["object_id"], "category": g["category"],
@@ -124,9 +112,10 @@ def _table(rows: list[dict[str, Any]]) -> str:
 
 def run_check(args: argparse.Namespace) -> int:
     """Run ``check``: 0 when every verification passes, 1 when one fails, 2 when it cannot run."""
-    from .evaluate import ground_truth
-    from .output import read_lines
-    from .predict import PredictOptions, run_predict
+    from ..batch.options import PredictOptions
+    from ..batch.output import read_lines
+    from ..batch.run import run_predict
+    from ..evaluation.dataset import ground_truth
 
     try:
         dataset = args.example if args.example is not None else find_example_dataset(find_examples_dir())

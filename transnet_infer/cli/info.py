@@ -10,9 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from .. import __version__
-from ..errors import TransNetError
-
-EXIT_OK, EXIT_FAILED = 0, 1
+from ..errors import EXIT_FAILED, EXIT_OK, TransNetError
 
 
 def _version(module: str) -> str:

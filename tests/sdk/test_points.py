@@ -1,0 +1,219 @@
+"""Tests of transnet_infer.pipeline.points: reproducible sampling and the generalized point cloud."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from transnet_infer.errors import InputError
+from transnet_infer.pipeline.crop import CropBox
+from transnet_infer.pipeline.points import (
+    POINT_FEATURES,
+    batch_point_clouds,
+    point_cloud,
+    sample_indices,
+    translation_prior,
+    valid_pixels,
+)
+
+
+def random_valid(p: int, fraction: float, seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).random((p, p)) < fraction
+
+
+def test_same_seed_and_key_give_the_same_samples_and_others_differ():
+    valid = random_valid(32, 0.3, 0)
+    a = sample_indices(valid, 128, seed=7, key=41)
+    np.testing.assert_array_equal(a, sample_indices(valid.copy(), 128, seed=7, key=41))
+    assert not np.array_equal(a, sample_indices(valid, 128, seed=7, key=42))
+    assert not np.array_equal(a, sample_indices(valid, 128, seed=8, key=41))
+    assert a.dtype == np.int64 and a.shape == (128,)
+
+
+def test_enough_pixels_are_drawn_without_replacement():
+    valid = random_valid(32, 0.3, 1)
+    idx = sample_indices(valid, 200, seed=0, key=3)
+    assert len(np.unique(idx)) == 200
+    assert valid.reshape(-1)[idx].all()
+    exact = sample_indices(valid, int(valid.sum()), seed=0, key=3)
+    np.testing.assert_array_equal(np.sort(exact), np.flatnonzero(valid))
+
+
+def test_too_few_pixels_are_all_used_then_drawn_with_replacement():
+    # 40 valid pixels, 50 samples: plain drawing with replacement would miss about 11 of them.
+    valid = np.zeros((16, 16), dtype=bool)
+    valid[3:7, 4:14] = True
+    idx = sample_indices(valid, 50, seed=1, key=0)
+    assert idx.shape == (50,)
+    np.testing.assert_array_equal(np.unique(idx), np.flatnonzero(valid))
+
+
+def test_sampling_is_uniform_over_the_valid_pixels():
+    # 20 valid pixels, 5 drawn per key: each pixel is drawn 2000 * 5 / 20 = 500 times on average
+    # (standard deviation about 19); a sampler that favours low indices fails by far.
+    valid = np.zeros((8, 8), dtype=bool)
+    valid.reshape(-1)[np.arange(0, 60, 3)] = True
+    counts = np.zeros(64)
+    for key in range(2000):
+        np.add.at(counts, sample_indices(valid, 5, seed=0, key=key), 1)
+    assert np.all(counts[~valid.reshape(-1)] == 0)
+    assert np.all(np.abs(counts[valid.reshape(-1)] - 500) < 100)
+
+
+@pytest.mark.parametrize(
+    ("args", "argument"),
+    [
+        ((np.zeros((4, 4), bool), 8, 0, 0), "mask"),
+        ((np.ones((4, 4), bool), 0, 0, 0), "n"),
+        ((np.ones((4, 4), bool), 8, -1, 0), "seed"),
+        ((np.ones((4, 4), bool), 8, 0, 1.5), "key"),
+    ],
+)
+def test_sample_indices_errors(args, argument):
+    with pytest.raises(InputError) as info:
+        sample_indices(*args)
+    assert info.value.argument == argument
+
+
+def test_valid_pixels_needs_mask_and_positive_finite_depth():
+    mask = np.array([[True, True, True, True], [True, False, True, True]])
+    depth = np.array([[1.0, 0.0, np.nan, -2.0], [np.inf, 1.0, 0.5, 2.0]], dtype=np.float32)
+    np.testing.assert_array_equal(valid_pixels(mask, depth), [[True, False, False, False], [False, False, True, True]])
+
+
+@st.composite
+def plane_scenes(draw):
+    fx, fy = draw(st.floats(200.0, 1500.0)), draw(st.floats(200.0, 1500.0))
+    K = np.array([[fx, 0.0, draw(st.floats(100.0, 700.0))], [0.0, fy, draw(st.floats(100.0, 700.0))], [0, 0, 1]])
+    f = min(fx, fy)
+    box = CropBox(
+        cx=K[0, 2] + draw(st.floats(-0.3, 0.3)) * f,
+        cy=K[1, 2] + draw(st.floats(-0.3, 0.3)) * f,
+        side=draw(st.floats(0.05, 0.4)) * f,
+        patch_size=draw(st.integers(8, 32)),
+    )
+    plane = (draw(st.floats(-0.5, 0.5)), draw(st.floats(-0.5, 0.5)), draw(st.floats(0.3, 3.0)))
+    return K, box, plane, draw(st.integers(1, 400)), draw(st.integers(0, 2**31))
+
+
+@settings(deadline=None, derandomize=True, max_examples=60)
+@given(plane_scenes())
+def test_point_cloud_of_a_plane(scene):
+    K, box, (a, b, c), n, seed = scene
+    p = box.patch_size
+    u, v = box.patch_pixel_centres()
+    # Independent geometry: rays by a linear solve, depth where the ray meets z = a x + b y + c.
+    d = np.linalg.solve(K, np.stack([u.ravel(), v.ravel(), np.ones(p * p)])).T  # (P*P, 3), d_z = 1
+    depth = (c / (1.0 - a * d[:, 0] - b * d[:, 1])).reshape(p, p)
+    normal = np.array([-a, -b, 1.0]) / np.linalg.norm([-a, -b, 1.0])
+    normals = np.broadcast_to(-normal, (p, p, 3))  # toward the camera
+    rng = np.random.default_rng(seed)
+    rgb = rng.integers(0, 256, (p, p, 3), dtype=np.uint8)
+    mask = rng.random((p, p)) < 0.6
+    mask[p // 2, p // 2] = True
+    idx = sample_indices(valid_pixels(mask, depth), n, seed, key=5)
+
+    features, xyz = point_cloud(rgb, depth, normals, u, v, K, idx)
+    assert features.shape == (n, 10) and features.dtype == np.float32
+    assert xyz.shape == (n, 3) and xyz.dtype == np.float64
+    np.testing.assert_allclose(xyz[:, 2], a * xyz[:, 0] + b * xyz[:, 1] + c, rtol=1e-10, atol=1e-12)
+    analytic = depth.reshape(-1)[idx, None] * d[idx]
+    np.testing.assert_allclose(xyz, analytic, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(translation_prior(xyz), analytic.mean(axis=0), rtol=1e-9, atol=1e-12)
+
+    assert POINT_FEATURES == ("r", "g", "b", "depth", "nx", "ny", "nz", "rx", "ry", "rz")
+    np.testing.assert_allclose(features[:, 0:3], rgb.reshape(-1, 3)[idx] / 255.0, atol=1e-7)
+    np.testing.assert_allclose(features[:, 3], depth.reshape(-1)[idx], rtol=1e-6)
+    np.testing.assert_allclose(features[:, 4:7], np.broadcast_to(-normal, (n, 3)), atol=1e-7)
+    rays = features[:, 7:10].astype(np.float64)
+    np.testing.assert_allclose(np.linalg.norm(rays, axis=1), 1.0, atol=1e-6)
+    np.testing.assert_allclose(rays, analytic / np.linalg.norm(analytic, axis=1, keepdims=True), atol=1e-6)
+    assert np.all(np.sum(rays * features[:, 4:7], axis=1) <= 0)  # normals face the camera
+
+
+def test_point_cloud_validates_shapes_and_indices():
+    p = 8
+    u, v = CropBox(100.0, 100.0, 20.0, p).patch_pixel_centres()
+    K = np.array([[500.0, 0, 100], [0, 500.0, 100], [0, 0, 1]])
+    good = dict(
+        rgb_patch=np.zeros((p, p, 3), np.uint8), depth_patch=np.ones((p, p)), normals=np.zeros((p, p, 3)), u=u, v=v
+    )
+    point_cloud(**good, K=K, idx=np.array([0, 63]))
+    for key, bad in [
+        ("rgb_patch", np.zeros((p, p, 3), np.float32)),
+        ("normals", np.zeros((3, p, p))),
+        ("u", u[:-1]),
+    ]:
+        with pytest.raises(InputError):
+            point_cloud(**(good | {key: bad}), K=K, idx=np.array([0]))
+    for idx in (np.array([64]), np.array([-1]), np.array([0.5]), np.array([[0]])):
+        with pytest.raises(InputError) as info:
+            point_cloud(**good, K=K, idx=idx)
+        assert info.value.argument == "idx"
+    with pytest.raises(InputError):
+        translation_prior(np.zeros((0, 3)))
+
+
+def test_batch_point_clouds_equal_the_single_instance_path():
+    rng = np.random.default_rng(11)
+    b, p, n = 3, 16, 50
+    K = np.array([[600.0, 0.0, 320.0], [0.0, 590.0, 240.0], [0.0, 0.0, 1.0]])
+    boxes = [CropBox(300.0 + 20 * i, 200.0 - 10 * i, 40.0 + 5 * i, p) for i in range(b)]
+    uv = [box.patch_pixel_centres() for box in boxes]
+    u = np.stack([x[0] for x in uv])
+    v = np.stack([x[1] for x in uv])
+    rgb = rng.integers(0, 256, (b, p, p, 3), dtype=np.uint8)
+    depth = rng.uniform(0.5, 1.5, (b, p, p)).astype(np.float32)
+    depth[1, :, :12] = 0.0  # instance 1 has few valid pixels: sampled with replacement
+    normals = rng.normal(size=(b, p, p, 3)).astype(np.float32)
+    masks = rng.random((b, p, p)) < 0.5
+    keys = [41, 7, 12]
+    pc = batch_point_clouds(rgb, depth, normals, masks, u, v, K, n, seed=3, keys=keys)
+    assert pc.features.shape == (b, n, 10) and pc.xyz.shape == (b, n, 3) and pc.t0.shape == (b, 3)
+    for i in range(b):
+        idx = sample_indices(valid_pixels(masks[i], depth[i]), n, 3, keys[i])
+        np.testing.assert_array_equal(pc.indices[i], idx)
+        f, xyz = point_cloud(rgb[i], depth[i], normals[i], u[i], v[i], K, idx)
+        np.testing.assert_array_equal(pc.features[i], f)
+        np.testing.assert_array_equal(pc.xyz[i], xyz)
+        np.testing.assert_allclose(pc.t0[i], xyz.mean(axis=0), rtol=1e-12)
+    centred = pc.centred_xyz()
+    assert centred.dtype == np.float32
+    np.testing.assert_allclose(centred.astype(np.float64).mean(axis=1), 0.0, atol=1e-6)
+
+    masks[2] = False
+    with pytest.raises(InputError) as info:
+        batch_point_clouds(rgb, depth, normals, masks, u, v, K, n, seed=3, keys=keys)
+    assert info.value.argument == "mask_patches[2]"
+    with pytest.raises(InputError) as info:
+        batch_point_clouds(rgb, depth, normals, masks, u, v, K, n, seed=3, keys=keys[:2])
+    assert info.value.argument == "keys"
+
+
+def test_empty_batch():
+    z = np.zeros((0, 4, 4))
+    pc = batch_point_clouds(
+        np.zeros((0, 4, 4, 3), np.uint8), z, np.zeros((0, 4, 4, 3)), z, z, z, np.eye(3), 10, 0, []
+    )
+    assert pc.features.shape == (0, 10, 10) and pc.xyz.shape == (0, 10, 3) and pc.t0.shape == (0, 3)
+
+
+def test_normals_facing_away_are_flipped_toward_the_camera():
+    P = 8
+    K = np.array([[50.0, 0, 4], [0, 50.0, 4], [0, 0, 1]])
+    v, u = np.mgrid[:P, :P].astype(np.float64)
+    rgb = np.zeros((P, P, 3), np.uint8)
+    depth = np.ones((P, P))
+    rng = np.random.default_rng(5)
+    n = rng.normal(size=(P, P, 3))
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    idx = np.arange(P * P)
+    feats, _ = point_cloud(rgb, depth, n, u, v, K, idx)
+    rays = np.stack([(u - 4) / 50, (v - 4) / 50, np.ones_like(u)], -1).reshape(-1, 3)
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    flat = n.reshape(-1, 3)
+    expected = np.where(((flat * rays).sum(1) > 0)[:, None], -flat, flat)
+    assert np.allclose(feats[:, 4:7], expected, atol=1e-6)
+    assert np.all((feats[:, 4:7] * rays).sum(1) <= 1e-6)
