@@ -27,6 +27,9 @@ import torch
 from transnet_infer.errors import InputError, ModelError
 
 STATE_FORMAT = "export.train.state/1"
+# Arithmetic of the forward passes: fp32, or bf16 autocast (AMX tiles on recent x86 CPUs) with
+# fp32 master weights, fp32 gradients and fp32 losses.
+PRECISIONS = ("fp32", "bf16")
 STATE_FILE = "state.pt"
 LOG_FILE = "log.jsonl"
 DONE_FILE = "done.json"
@@ -242,8 +245,12 @@ class LoopSpec:
     checkpoint_every : int
         Steps between checkpoints (epoch ends always checkpoint).
     fingerprint : mapping
-        Every setting the steps depend on (hyperparameters, data); a resume with another
-        fingerprint is refused.
+        Every setting the steps depend on (hyperparameters, data, precision); a resume with
+        another fingerprint is refused.
+    precision : {"fp32", "bf16"}
+        "bf16" runs the model's forward pass under CPU autocast to bfloat16 (matrix products
+        and convolutions in bf16, reductions and normalisations in fp32, as autocast chooses)
+        and hands the losses fp32 outputs.
     """
 
     epochs: int
@@ -251,6 +258,7 @@ class LoopSpec:
     seed: int
     checkpoint_every: int
     fingerprint: Mapping[str, Any]
+    precision: str = "fp32"
 
     def steps_per_epoch(self, n_items: int) -> int:
         return n_items // self.batch_size
@@ -276,11 +284,42 @@ def _json_roundtrip(obj: Mapping[str, Any]) -> dict[str, Any]:
     return json.loads(json.dumps(obj, sort_keys=True))
 
 
+def _float32(out: Any) -> Any:
+    """``out`` with every floating tensor in it (tensors, tuples, lists, dicts) as float32."""
+    if isinstance(out, torch.Tensor):
+        return out.float() if out.is_floating_point() else out
+    if isinstance(out, (tuple, list)):
+        return type(out)(_float32(o) for o in out)
+    if isinstance(out, dict):
+        return {k: _float32(v) for k, v in out.items()}
+    return out
+
+
+class Bf16Forward(torch.nn.Module):
+    """The wrapped model with its forward pass under bf16 autocast and float32 outputs.
+
+    The weights stay the wrapped model's own fp32 parameters (autocast casts copies per op), so
+    the optimiser updates fp32 master weights; the outputs are cast back so that every loss,
+    a sum of many small terms, is computed in fp32.
+    """
+
+    def __init__(self, model: torch.nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, *args, **kwargs):
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = self.model(*args, **kwargs)
+        return _float32(out)
+
+
 def check_loop_args(spec: LoopSpec, n_items: int) -> None:
     for name in ("epochs", "batch_size", "checkpoint_every"):
         value = getattr(spec, name)
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise InputError(name, f"must be a positive integer, got {value!r}")
+    if spec.precision not in PRECISIONS:
+        raise InputError("precision", f"must be one of {PRECISIONS}, got {spec.precision!r}")
     if n_items < spec.batch_size:
         raise InputError("batch_size", f"{spec.batch_size} exceeds the {n_items} training items")
 
@@ -329,7 +368,8 @@ def run_loop(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     state_path = out_dir / STATE_FILE
-    fingerprint = _json_roundtrip(spec.fingerprint)
+    fingerprint = _json_roundtrip({**spec.fingerprint, "precision": spec.precision})
+    forward = Bf16Forward(model) if spec.precision == "bf16" else model
     step = 0
     if state_path.exists():
         try:
@@ -376,7 +416,7 @@ def run_loop(
             items = epoch_order(n_items, spec.seed, epoch)[b * spec.batch_size:(b + 1) * spec.batch_size]
             batch = make_batch(epoch, items)
             model.train()
-            loss, terms = compute_loss(model, batch)
+            loss, terms = compute_loss(forward, batch)
             if not torch.isfinite(loss):
                 raise ModelError(out_dir, f"non-finite loss {loss.item()} at step {step} (terms "
                                           f"{ {k: float(v) for k, v in terms.items()} })")

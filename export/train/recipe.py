@@ -92,6 +92,7 @@ class RecipeConfig:
     augment: bool = True
     depth_dropout: float = 0.3
     checkpoint_every: int = 200
+    precision: str = "fp32"
     depth_epochs: int = 8
     depth_batch: int = 8
     depth_lr: float = 1e-3
@@ -274,7 +275,7 @@ def _stage1_settings(c: RecipeConfig, net: str) -> s1.Stage1Settings:
     prefix = "depth" if net == "depth" else "normals"
     return replace(s1.DEFAULTS[net], epochs=getattr(c, f"{prefix}_epochs"), batch_size=getattr(c, f"{prefix}_batch"),
                    lr=getattr(c, f"{prefix}_lr"), width=getattr(c, f"{prefix}_width"), seed=c.seed,
-                   checkpoint_every=c.checkpoint_every)
+                   checkpoint_every=c.checkpoint_every, precision=c.precision)
 
 
 def step_stage1(run: Run, budget: Budget, stop: StopFlag, max_steps: int | None = None,
@@ -309,7 +310,7 @@ def step_stage1(run: Run, budget: Budget, stop: StopFlag, max_steps: int | None 
 def _stage2_settings(c: RecipeConfig) -> s2.Stage2Settings:
     return s2.Stage2Settings(epochs=c.stage2_epochs, batch_size=c.stage2_batch, lr=c.stage2_lr,
                              num_points=c.num_points, features=c.features, net=c.stage2_net, seed=c.seed,
-                             checkpoint_every=c.checkpoint_every, init=c.stage2_init)
+                             checkpoint_every=c.checkpoint_every, init=c.stage2_init, precision=c.precision)
 
 
 def step_stage2(run: Run, budget: Budget, stop: StopFlag, max_steps: int | None = None) -> bool:

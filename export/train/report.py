@@ -186,8 +186,8 @@ def tables(reports: Mapping[str, Any], pixels: Mapping[str, Any]) -> str:
 
 def step_report(run, budget: Budget, stop: StopFlag) -> bool:
     """Run the report over the run's test split (resumable); False when it stopped early."""
-    from transnet_infer.evaluation.plots import write_plots
     from transnet_infer.estimator import Estimator
+    from transnet_infer.evaluation.plots import write_plots
 
     c = run.config
     out = run.dir / "report"

@@ -66,6 +66,8 @@ class Stage1Settings:
         Initialisation, item order and augmentation seed.
     checkpoint_every : int
         Steps between checkpoints.
+    precision : {"fp32", "bf16"}
+        Arithmetic of the forward passes (``export.train.loop.LoopSpec``).
     """
 
     net: str
@@ -79,6 +81,7 @@ class Stage1Settings:
     width: int | None = None
     seed: int = 0
     checkpoint_every: int = 200
+    precision: str = "fp32"
 
     def __post_init__(self):
         if self.net not in NETS:
@@ -164,7 +167,7 @@ def train_stage1(
     spec = LoopSpec(settings.epochs, settings.batch_size, settings.seed, settings.checkpoint_every, {
         "settings": asdict(settings), "data": dict(data_fingerprint), "norm": asdict(norm),
         "augment": asdict(dataset.augment), "geometry": asdict(dataset.geometry), "data_seed": dataset.seed,
-    })
+    }, settings.precision)
     optimizer, scheduler = build_optimizer(net, settings, settings.epochs * spec.steps_per_epoch(len(dataset)))
 
     def make_batch(epoch: int, items: np.ndarray) -> dict[str, torch.Tensor]:

@@ -272,6 +272,8 @@ class Stage2Settings:
     init : str or None
         ``stage2.pt`` of an earlier training whose weights start this one (fine-tuning, e.g.
         after stage 1 changed); its net and point features must be this training's.
+    precision : {"fp32", "bf16"}
+        Arithmetic of the forward passes (``export.train.loop.LoopSpec``).
     """
 
     epochs: int = 30
@@ -285,6 +287,7 @@ class Stage2Settings:
     seed: int = 0
     checkpoint_every: int = 100
     init: str | None = None
+    precision: str = "fp32"
 
     def __post_init__(self):
         if self.features not in FEATURE_SETS:
@@ -335,7 +338,7 @@ def train_stage2(
     spec = LoopSpec(settings.epochs, settings.batch_size, settings.seed, settings.checkpoint_every, {
         "settings": settings.to_dict(), "data": dict(data_fingerprint), "mean_sizes": dataset.mean_sizes,
         "items": len(dataset),
-    })
+    }, settings.precision)
     total = settings.epochs * spec.steps_per_epoch(len(dataset))
     optimizer = torch.optim.AdamW(model.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
     schedule = functools.partial(warmup_cosine, total=total, warmup=max(1, round(settings.warmup * total)))
