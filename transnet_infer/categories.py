@@ -39,7 +39,7 @@ _INSTANCE_SUFFIX = re.compile(r"_\d+$")
 def category_of_object(name: str) -> CategoryInfo | None:
     """Category of an object name, or None when it maps to none of the six.
 
-    The category is the name with a trailing ``_<digits>`` removed (ClearPose convention):
-    ``water_cup_3`` is a water_cup, ``beaker_1`` maps to nothing.
+    The category is the name with a trailing ``_<digits>`` removed (ClearPose convention), in
+    any case: ``water_cup_3`` and ``Water_Cup_3`` are water_cups, ``beaker_1`` maps to nothing.
     """
-    return BY_NAME.get(_INSTANCE_SUFFIX.sub("", name.strip()))
+    return BY_NAME.get(_INSTANCE_SUFFIX.sub("", name.strip()).lower())

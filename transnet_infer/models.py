@@ -91,9 +91,10 @@ class Manifest:
         return {k: v for k, v in self.raw.items() if k not in GRAPH_ENTRIES}
 
     def category(self, key: int | str) -> Category:
-        """Look a category up by id or name; KeyError if the models do not know it."""
+        """Look a category up by id or name (any case: ``Bottle``); KeyError if the models do not know it."""
+        name = key.strip().lower() if isinstance(key, str) else None
         for c in self.categories:
-            if key == c.id or key == c.name:
+            if key == c.id or name == c.name:
                 return c
         raise KeyError(key)
 

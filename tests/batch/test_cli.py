@@ -497,9 +497,13 @@ def test_check_verify_catches_bad_rotations_and_missing_estimates():
     assert any(p.startswith(f"{KEYS[1]} #2 (bottle): no estimate") for p in problems)
 
 
-def test_check_without_examples_fails_clearly(tmp_path):
-    from transnet_infer.cli.check import find_example_dataset
+def test_check_finds_the_bundled_example_and_fails_clearly_without_it(tmp_path, monkeypatch):
+    from transnet_infer.cli import check
     from transnet_infer.errors import DatasetError
 
-    with pytest.raises(DatasetError, match="no ClearPose-layout example"):
-        find_example_dataset(tmp_path)
+    assert (check.bundled_example() / "objects.csv").is_file()
+    # A package without its example (neither the installed package nor a checkout folder).
+    monkeypatch.setattr(check, "EXAMPLE_PACKAGE", "transnet_infer.no_such_example")
+    monkeypatch.setattr(check, "__file__", str(tmp_path / "site" / "transnet_infer" / "cli" / "check.py"))
+    with pytest.raises(DatasetError, match="no bundled example scene .* give --example DIR"):
+        check.bundled_example()

@@ -77,6 +77,10 @@ class Summary:
     interrupted: bool = False
     seconds: float = 0.0
     failures: list[tuple[str, str]] = field(default_factory=list)
+    # Skips of instances whose names map to no category, by reason (which names the name): a
+    # misspelt or unknown category must not pass unseen in a run that exits 0.
+    unknown_categories: dict[str, int] = field(default_factory=dict)
+    tree_notes: int = 0  # symbolic links to folders left out of the input (loops, duplicates)
 
     def text(self) -> str:
         done_now = self.estimated + self.failed
@@ -87,6 +91,12 @@ class Summary:
             f"{self.instances} instances estimated, {self.skipped} skipped; {done_now} frames in "
             f"{self.seconds:.1f} s ({fps:.2f} frames/s)",
         ]
+        if self.unknown_categories:
+            lines.append(f"{sum(self.unknown_categories.values())} of the skipped instances have no category:")
+            lines += [f"  skipped x{n}: {reason}" for reason, n in self.unknown_categories.items()]
+        if self.tree_notes:
+            lines.append(f"{self.tree_notes} symbolic link(s) to folders not followed (loops or duplicates, "
+                         "see the warnings)")
         lines += [f"  failed: {key}: {message}" for key, message in self.failures]
         return "\n".join(lines)
 

@@ -70,8 +70,10 @@ def run_predict(opts: PredictOptions, out_stream=None, err_stream=None) -> int:
     except TransNetError as exc:
         print(f"error: {exc}", file=err_stream)
         return EXIT_USAGE
+    for note in source.tree_notes:
+        print(f"warning: {note}", file=err_stream)
 
-    summary = Summary(frames=len(keys), resumed=len(predictions.done))
+    summary = Summary(frames=len(keys), resumed=len(predictions.done), tree_notes=len(source.tree_notes))
     todo = [k for k in keys if k not in predictions.done]
     progress = Progress(len(keys), summary.resumed, opts.progress)
     status = EXIT_OK
@@ -99,6 +101,10 @@ def run_predict(opts: PredictOptions, out_stream=None, err_stream=None) -> int:
                     summary.estimated += 1
                     summary.instances += len(record["objects"])
                     summary.skipped += len(record["skipped"])
+                    for skip in record["skipped"]:
+                        if skip["category"] is None:
+                            reason = skip["reason"]
+                            summary.unknown_categories[reason] = summary.unknown_categories.get(reason, 0) + 1
         except (ModelError, SetupError, OutputError) as exc:
             progress.close()
             try:

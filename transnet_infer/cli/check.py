@@ -18,7 +18,8 @@ from typing import Any
 from ..errors import EXIT_FAILED, EXIT_OK, EXIT_USAGE, DatasetError, TransNetError
 from ..geometry import rotation_problem
 
-EXAMPLES_DIR = "examples"
+# The example scene installs as this package (pyproject.toml: examples/synthetic_scene).
+EXAMPLE_PACKAGE = "transnet_infer.bundled_example"
 # Bounds of the check, per instance. Translation: the distance of box centres.
 MAX_TRANSLATION_CM = 10.0
 # Rotation (symmetry-aware, SPEC 5): the median over instances must stay below this.
@@ -27,27 +28,26 @@ MAX_MEDIAN_ROTATION_DEG = 45.0
 ROTATION_TOLERANCE = 1e-6
 
 
-def find_examples_dir() -> Path:
-    """The ``examples/`` folder next to the package (a source checkout or an unpacked sdist).
+def bundled_example() -> Path:
+    """The example scene shipped with the package: ``transnet_infer.bundled_example`` when
+    installed (a wheel or an editable install), else ``examples/synthetic_scene`` of a checkout.
 
     Raises
     ------
     DatasetError
-        No such folder: the package was installed without its examples.
+        Neither holds objects.csv: the package was installed without its example.
     """
-    folder = Path(__file__).resolve().parents[2] / EXAMPLES_DIR
-    if not folder.is_dir():
-        raise DatasetError(folder, "no examples folder next to the package (installed from a wheel?); "
-                                   "run from a source checkout or give --example DIR")
-    return folder
+    import importlib.util
 
-
-def find_example_dataset(examples: Path) -> Path:
-    """The first ClearPose-layout dataset (a folder with objects.csv) in ``examples``, in name order."""
-    found = sorted(examples.rglob("objects.csv"), key=lambda p: (len(p.parts), str(p)))
-    if not found:
-        raise DatasetError(examples, "holds no ClearPose-layout example (no objects.csv below it)")
-    return found[0].parent
+    spec = importlib.util.find_spec(EXAMPLE_PACKAGE)
+    for location in (spec.submodule_search_locations or []) if spec is not None else []:
+        if (Path(location) / "objects.csv").is_file():
+            return Path(location)
+    checkout = Path(__file__).resolve().parents[2] / "examples" / "synthetic_scene"
+    if (checkout / "objects.csv").is_file():
+        return checkout
+    raise DatasetError(checkout, f"no bundled example scene (neither the package {EXAMPLE_PACKAGE} nor this "
+                                 "folder holds objects.csv); reinstall the package or give --example DIR")
 
 
 def verify(lines: list[dict[str, Any]], truth: list[dict[str, Any]]) -> tuple[list[dict[str, Any]], list[str]]:
@@ -118,7 +118,7 @@ def run_check(args: argparse.Namespace) -> int:
     from ..evaluation.dataset import ground_truth
 
     try:
-        dataset = args.example if args.example is not None else find_example_dataset(find_examples_dir())
+        dataset = args.example if args.example is not None else bundled_example()
         _, truth = ground_truth(dataset)
     except TransNetError as exc:
         print(f"error: {exc}", file=sys.stderr)

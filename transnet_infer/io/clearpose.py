@@ -28,6 +28,7 @@ from ..errors import DatasetError, InputError, MissingDependencyError
 from ..geometry import rotation_problem
 from . import images as imageio
 from .meshes import mesh_box
+from .walk import TreeWalk, natural_key
 
 OBJECTS_CSV = "objects.csv"
 MODEL_DIR = "model"
@@ -121,12 +122,6 @@ class FrameRef:
 
 
 # ---------------------------------------------------------------- small pure helpers
-
-
-def natural_key(text: str) -> tuple:
-    """Sort key that orders embedded numbers by value: ``set2`` before ``set10``."""
-    parts = re.split(r"(\d+)", text)
-    return tuple((0, int(part), part) if part.isdigit() else (1, 0, part) for part in parts)
 
 
 def box_centred_translation(R: np.ndarray, t: np.ndarray, centre: np.ndarray) -> np.ndarray:
@@ -403,13 +398,6 @@ def _parse_frame_meta(record: object, path: Path, prefix: str) -> _FrameMeta:
 # ---------------------------------------------------------------- the dataset
 
 
-def _subdirs(folder: Path) -> list[Path]:
-    return sorted(
-        (child for child in folder.iterdir() if child.is_dir() and not child.name.startswith(".")),
-        key=lambda child: natural_key(child.name),
-    )
-
-
 def _is_scene(folder: Path) -> bool:
     return (folder / SCENE_METADATA).is_file() or any(folder.glob(f"*{FRAME_META_SUFFIX}"))
 
@@ -438,7 +426,10 @@ class ClearPoseDataset:
         self.objects = read_objects_csv(self.root / OBJECTS_CSV)
         self.load_true = load_true
         self._max_id = max(self.objects)
+        # Symbolic links: each real scene once; the loops and duplicates left out are in tree_notes.
+        self._walk = TreeWalk(Path(path).resolve())
         self._scenes = self._find_scenes(Path(path).resolve())
+        self.tree_notes: tuple[str, ...] = tuple(self._walk.notes)
         self._refs: list[FrameRef] | None = None
         self._boxes: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._scene_metadata: OrderedDict[Path, dict] = OrderedDict()
@@ -448,18 +439,19 @@ class ClearPoseDataset:
 
     def _find_scenes(self, start: Path) -> list[Path]:
         level = len(start.relative_to(self.root).parts)
+        walk = self._walk
         if level == 0:
-            sets = [folder for folder in _subdirs(start) if folder.name != MODEL_DIR]
-            scenes = [scene for folder in sets for scene in _subdirs(folder)]
+            sets = [folder for folder in walk.subfolders(start) if folder.name != MODEL_DIR and walk.enter(folder)]
+            scenes = [scene for folder in sets for scene in walk.subfolders(folder)]
         elif level == 1 and start.name != MODEL_DIR:
-            scenes = _subdirs(start)
+            scenes = walk.subfolders(start)
         elif level == 2:
             if not _is_scene(start):
                 raise DatasetError(start, f"not a scene: no {SCENE_METADATA} and no *{FRAME_META_SUFFIX}")
             return [start]
         else:
             raise DatasetError(start, f"not the dataset root {self.root}, nor a set or scene folder of it")
-        scenes = [scene for scene in scenes if _is_scene(scene)]
+        scenes = [scene for scene in scenes if _is_scene(scene) and walk.enter(scene)]
         if not scenes:
             raise DatasetError(start, f"no scene folder (one with {SCENE_METADATA} or *{FRAME_META_SUFFIX})")
         return scenes

@@ -31,7 +31,7 @@ from ..categories import BY_ID, category_of_object
 from ..errors import DatasetError, InputError
 from ..pipeline.camera import check_intrinsics
 from . import images as imageio
-from .clearpose import natural_key
+from .walk import TreeWalk, natural_key
 
 COLOR_SUFFIX = "-color.png"
 DEPTH_SUFFIX = "-depth.png"
@@ -89,14 +89,13 @@ def is_frame_folder(folder: Path) -> bool:
     return any(folder.glob(f"*{COLOR_SUFFIX}"))
 
 
-def _frame_folders(root: Path) -> list[Path]:
-    """Frame folders at or below ``root``, depth first in natural order; hidden folders skipped."""
+def _frame_folders(root: Path, walk: TreeWalk) -> list[Path]:
+    """Frame folders at or below ``root``, depth first in natural order; hidden folders skipped,
+    each real directory once (``walk`` notes the symbolic links left out)."""
     found = [root] if is_frame_folder(root) else []
-    children = sorted(
-        (c for c in root.iterdir() if c.is_dir() and not c.name.startswith(".")), key=lambda c: natural_key(c.name)
-    )
-    for child in children:
-        found.extend(_frame_folders(child))
+    for child in walk.subfolders(root):
+        if walk.enter(child):
+            found.extend(_frame_folders(child, walk))
     return found
 
 
@@ -199,7 +198,10 @@ class FolderDataset:
         if not path.is_dir():
             raise DatasetError(path, "not a folder")
         self.root = path.resolve()
-        folders = _frame_folders(self.root)
+        walk = TreeWalk(self.root)
+        folders = _frame_folders(self.root, walk)
+        # Symbolic links left out (loops, second ways into a folder already read), one line each.
+        self.tree_notes: tuple[str, ...] = tuple(walk.notes)
         if not folders:
             raise DatasetError(path, f"no *{COLOR_SUFFIX} in this folder or below it")
         base = self.root.parent

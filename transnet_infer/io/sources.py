@@ -67,6 +67,8 @@ class InputSource:
     ----------
     layout : str
         ``"clearpose"`` or ``"folder"``.
+    tree_notes : tuple of str
+        The symbolic links to folders that were left out, loops and duplicates (io/walk.py).
     """
 
     def __init__(self, path: str | Path):
@@ -83,6 +85,7 @@ class InputSource:
 
             self.layout = "folder"
             self._dataset = FolderDataset(path)
+        self.tree_notes = self._dataset.tree_notes
         self._refs = {ref.key: ref for ref in self._dataset.refs()}
 
     def keys(self) -> list[str]:
