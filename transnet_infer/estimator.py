@@ -63,9 +63,14 @@ class Estimator:
         At most this many instances go through a graph in one call; bounds memory for frames
         with many instances. onnxruntime's CPU arena grows with it: about 110 MB at 1, 250 MB
         at 4, 840 MB at 16 for the bundled graphs (docs/RELIABILITY.md).
-    precision : {"fp32", "int8"}
-        "int8" runs stage 1 through the folder's statically quantised ``stage1_int8`` graph
-        (export/quantize.py, docs/PERFORMANCE.md); ModelError if the folder has none.
+    precision : {"fp32", "bf16", "int8"}
+        "bf16" (``backend="openvino"`` only) computes both graphs' float operators in bf16 on the
+        CPU's AMX or AVX-512 BF16 units. "int8" runs stage 1 through the folder's statically
+        quantised ``stage1_int8`` graph (export/quantize.py, docs/PERFORMANCE.md); ModelError if
+        the folder has none. A combination that cannot run is an InputError naming ``precision``.
+    backend : {"onnxruntime", "openvino"}
+        What runs the graphs. "openvino" needs the optional extra (``pip install
+        'transnet-infer[openvino]'``; MissingDependencyError otherwise) and is imported only then.
 
     Notes
     -----
@@ -84,6 +89,7 @@ class Estimator:
         seed: int = 0,
         chunk_size: int = DEFAULT_CHUNK,
         precision: str = "fp32",
+        backend: str = "onnxruntime",
     ):
         for name, value, allow_none in (("num_points", num_points, True), ("chunk_size", chunk_size, False)):
             if (value is None and not allow_none) or (
@@ -92,7 +98,7 @@ class Estimator:
                 raise InputError(name, f"must be a positive integer, got {value!r}")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise InputError("seed", f"must be a non-negative integer, got {seed!r}")
-        self._models = ModelSet(models, providers=providers, threads=threads, precision=precision)
+        self._models = ModelSet(models, providers=providers, threads=threads, precision=precision, backend=backend)
         if self.manifest.point_features != points.POINT_FEATURES:
             raise ModelError(
                 self.model_dir,
@@ -110,8 +116,23 @@ class Estimator:
 
     @property
     def precision(self) -> str:
-        """"fp32", or "int8" when stage 1 runs the quantised graph."""
+        """The precision asked for: "fp32", "bf16", or "int8"; what each stage computes in: ``stages``."""
         return self._models.precision
+
+    @property
+    def backend(self) -> str:
+        """"onnxruntime" or "openvino": what runs the graphs."""
+        return self._models.backend
+
+    @property
+    def device(self) -> str:
+        """The device the graphs run on, as the backend names it."""
+        return self._models.device
+
+    @property
+    def stages(self) -> dict[str, dict[str, str]]:
+        """Per stage, the graph file and the precision it actually computes in (as the backend reports it)."""
+        return {k: dict(v) for k, v in self._models.stages.items()}
 
     @property
     def providers(self) -> tuple[str, ...]:

@@ -18,8 +18,10 @@ from typing import Any
 
 import numpy as np
 
+from . import backends
+from .backends import TensorInfo
 from .categories import BY_ID, SYMMETRIES
-from .errors import ModelError
+from .errors import InputError, ModelError
 
 MANIFEST_NAME = "manifest.json"
 FORMAT_VERSION = 1
@@ -30,7 +32,6 @@ STAGES = ("stage1", "stage2")
 # Optional graph entries: a replacement for one stage, picked by ModelSet(precision=...).
 INT8_ENTRY = "stage1_int8"
 GRAPH_ENTRIES = (*STAGES, INT8_ENTRY)
-PRECISIONS = ("fp32", "int8")
 
 
 @dataclass(frozen=True)
@@ -312,26 +313,47 @@ def load_manifest(model_dir: str | os.PathLike) -> Manifest:
     return Manifest.from_dict(d, path)
 
 
-def _check_tensors(path: Path, kind: str, actual: Sequence, expected: Mapping[str, tuple[int, ...]]) -> None:
+def _check_tensors(
+    path: Path, kind: str, actual: Sequence[TensorInfo], expected: Mapping[str, tuple[int, ...]]
+) -> None:
     names = [a.name for a in actual]
     if sorted(names) != sorted(expected):
         raise ModelError(path, f"graph {kind} {sorted(names)} do not match the manifest's {sorted(expected)}")
     for a in actual:
         want = expected[a.name]
-        got = [d if isinstance(d, int) and d >= 0 else -1 for d in a.shape]
-        if len(got) != len(want) or any(w != -1 and w != g for w, g in zip(want, got, strict=True)):
-            raise ModelError(path, f"graph {kind[:-1]} '{a.name}' has shape {a.shape}, the manifest says {list(want)}")
-        if a.type != "tensor(float)":
-            raise ModelError(path, f"graph {kind[:-1]} '{a.name}' is {a.type}, expected tensor(float)")
+        if len(a.shape) != len(want) or any(w != -1 and w != g for w, g in zip(want, a.shape, strict=True)):
+            raise ModelError(
+                path, f"graph {kind[:-1]} '{a.name}' has shape {list(a.shape)}, the manifest says {list(want)}"
+            )
+        if a.dtype != "float32":
+            raise ModelError(path, f"graph {kind[:-1]} '{a.name}' is {a.dtype}, expected float32")
+
+
+def _check_metadata(path: Path, meta: Mapping[str, str], entry: str, manifest: Manifest) -> None:
+    if meta.get(METADATA_STAGE_KEY) != entry:
+        found = meta.get(METADATA_STAGE_KEY)
+        raise ModelError(path, f"metadata '{METADATA_STAGE_KEY}' is {found!r}, expected {entry!r}")
+    if entry == INT8_ENTRY and meta.get(METADATA_PRECISION_KEY) != "int8":
+        found = meta.get(METADATA_PRECISION_KEY)
+        raise ModelError(path, f"metadata '{METADATA_PRECISION_KEY}' is {found!r}, expected 'int8'")
+    try:
+        facts = json.loads(meta.get(METADATA_MANIFEST_KEY, ""))
+    except json.JSONDecodeError as e:
+        raise ModelError(path, f"metadata '{METADATA_MANIFEST_KEY}' is missing or not JSON") from e
+    if facts != manifest.facts():
+        diff = sorted(k for k in set(facts) | set(manifest.facts()) if facts.get(k) != manifest.facts().get(k))
+        raise ModelError(path, f"metadata disagrees with the manifest on {diff}")
 
 
 class ModelSet:
-    """The two onnxruntime sessions of a model folder, checked against its manifest.
+    """The two compiled graphs of a model folder, checked against its manifest.
 
-    ``precision="int8"`` runs the folder's optional ``stage1_int8`` graph (export/quantize.py) as
-    stage 1; stage 2 is always the float graph. Sessions are built once and are safe to call from
-    several threads at once (onnxruntime's ``InferenceSession.run`` is thread-safe); this
-    object holds no other mutable state.
+    ``backend`` runs them (``"onnxruntime"``, the default, or ``"openvino"``, the optional extra);
+    ``precision`` picks what they compute in: ``"fp32"``; ``"bf16"`` (OpenVINO only: both graphs'
+    float operators in bf16 on AMX / AVX-512 BF16); ``"int8"`` (stage 1 from the folder's
+    optional ``stage1_int8`` QDQ graph, export/quantize.py; stage 2 in the backend's fastest float
+    precision, see ``backends.plan``). Graphs are compiled once and are safe to call from several
+    threads at once; this object holds no other mutable state.
     """
 
     def __init__(
@@ -340,12 +362,20 @@ class ModelSet:
         providers: Sequence[str] | None = None,
         threads: int | None = None,
         precision: str = "fp32",
+        backend: str = backends.DEFAULT_BACKEND,
     ):
-        import onnxruntime as ort
-
         self.model_dir = Path(model_dir) if model_dir is not None else default_model_dir()
-        if precision not in PRECISIONS:
-            raise ModelError(self.model_dir, f"precision must be one of {PRECISIONS}, got {precision!r}")
+        backend, precision = backends.check_choice(backend, precision)
+        if backend != "onnxruntime" and providers:
+            raise InputError("providers", f"are onnxruntime's; backend={backend!r} takes none, got {list(providers)}")
+        if threads is not None and (not isinstance(threads, int) or isinstance(threads, bool) or threads < 1):
+            raise ModelError(self.model_dir, f"threads must be a positive integer, got {threads!r}")
+        bf16_capable = False
+        if backend == "openvino":
+            from .backends import openvino  # MissingDependencyError naming the extra when it is absent
+
+            bf16_capable = openvino.bf16_capable()
+        stage_plans = backends.plan(backend, precision, bf16_capable)
         self.manifest = load_manifest(self.model_dir)
         if precision == "int8" and self.manifest.stage1_int8 is None:
             raise ModelError(
@@ -353,70 +383,33 @@ class ModelSet:
                 f"precision 'int8' needs a '{INT8_ENTRY}' graph entry, and this manifest has none "
                 "(python -m export.quantize adds one)",
             )
-        self.precision = precision
-        available = ort.get_available_providers()
-        requested = list(providers) if providers else ["CPUExecutionProvider"]
-        unknown = [p for p in requested if p not in available]
-        if unknown:
-            raise ModelError(self.model_dir, f"providers {unknown} are not available here (available: {available})")
-        if threads is not None and (not isinstance(threads, int) or isinstance(threads, bool) or threads < 1):
-            raise ModelError(self.model_dir, f"threads must be a positive integer, got {threads!r}")
-        opts = ort.SessionOptions()
-        if threads is not None:
-            opts.intra_op_num_threads = threads
-        opts.inter_op_num_threads = 1
-        # Pool threads spin while a graph runs and stop when it ends: each session has its own
-        # pool, and the threads of the stage that had just run kept spinning on the cores the next
-        # one needed (2 cores, 6 instances: 195 -> 155 ms a frame; spinning off altogether: 167 ms;
-        # docs/PERFORMANCE.md). It also leaves the cores to the robot's other processes between frames.
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "1")
-        opts.add_session_config_entry("session.force_spinning_stop", "1")
-        self._sessions = {}
-        entries = {"stage1": INT8_ENTRY if precision == "int8" else "stage1", "stage2": "stage2"}
-        for stage, entry in entries.items():
-            spec: GraphSpec = getattr(self.manifest, entry)
+        self.backend, self.precision = backend, precision
+        self._graphs: dict[str, backends.CompiledGraph] = {}
+        for stage, sp in stage_plans.items():
+            spec: GraphSpec = getattr(self.manifest, sp.entry)
             path = resolve_inside(self.model_dir, spec.file)
             try:
                 data = path.read_bytes()
             except OSError as e:
                 raise ModelError(path, f"cannot read graph: {e.strerror or e}") from e
-            # Hash the very bytes handed to onnxruntime, so nothing can change between check and load.
+            # Hash the very bytes handed to the backend, so nothing can change between check and load.
             digest = sha256_bytes(data)
             if digest != spec.sha256:
                 raise ModelError(path, f"sha256 {digest} does not match the manifest's {spec.sha256}")
-            try:
-                sess = ort.InferenceSession(data, sess_options=opts, providers=requested)
-            except Exception as e:  # onnxruntime raises its own exception types for unparsable graphs
-                raise ModelError(path, f"onnxruntime cannot load the graph: {e}") from e
-            _check_tensors(path, "inputs", sess.get_inputs(), spec.inputs)
-            _check_tensors(path, "outputs", sess.get_outputs(), spec.outputs)
-            meta = sess.get_modelmeta().custom_metadata_map
-            if meta.get(METADATA_STAGE_KEY) != entry:
-                raise ModelError(
-                    path, f"metadata '{METADATA_STAGE_KEY}' is {meta.get(METADATA_STAGE_KEY)!r}, expected {entry!r}"
-                )
-            if entry == INT8_ENTRY and meta.get(METADATA_PRECISION_KEY) != "int8":
-                found = meta.get(METADATA_PRECISION_KEY)
-                raise ModelError(path, f"metadata '{METADATA_PRECISION_KEY}' is {found!r}, expected 'int8'")
-            try:
-                facts = json.loads(meta.get(METADATA_MANIFEST_KEY, ""))
-            except json.JSONDecodeError as e:
-                raise ModelError(path, f"metadata '{METADATA_MANIFEST_KEY}' is missing or not JSON") from e
-            if facts != self.manifest.facts():
-                diff = sorted(
-                    k for k in set(facts) | set(self.manifest.facts()) if facts.get(k) != self.manifest.facts().get(k)
-                )
-                raise ModelError(path, f"metadata disagrees with the manifest on {diff}")
-            self._sessions[stage] = sess
-        self.providers = tuple(self._sessions["stage1"].get_providers())
+            graph = backends.compile_graph(backend, data, path, sp.compute, threads, providers)
+            _check_tensors(path, "inputs", graph.inputs, spec.inputs)
+            _check_tensors(path, "outputs", graph.outputs, spec.outputs)
+            _check_metadata(path, graph.metadata, sp.entry, self.manifest)
+            self._graphs[stage] = graph
+        s1 = self._graphs["stage1"]
+        self.providers = tuple(getattr(s1, "providers", ()))
+        self.device = s1.device
+        self.stages = {
+            stage: {"graph": getattr(self.manifest, sp.entry).file,
+                    "precision": "int8" if sp.entry == INT8_ENTRY else self._graphs[stage].precision}
+            for stage, sp in stage_plans.items()
+        }
 
     def run(self, stage: str, feeds: Mapping[str, np.ndarray], chunk: int) -> dict[str, np.ndarray]:
         """Run one stage on a batch, in chunks of at most ``chunk`` instances along axis 0."""
-        sess = self._sessions[stage]
-        names = [o.name for o in sess.get_outputs()]
-        n = next(iter(feeds.values())).shape[0]
-        parts = []
-        for s in range(0, n, chunk):
-            part = {k: np.ascontiguousarray(v[s : s + chunk], dtype=np.float32) for k, v in feeds.items()}
-            parts.append(sess.run(names, part))
-        return {name: np.concatenate([p[i] for p in parts], axis=0) for i, name in enumerate(names)}
+        return self._graphs[stage].run(feeds, chunk)

@@ -10,9 +10,13 @@ budget. Layout of a run folder (docs/TRAINING.md)::
     depth/ normals/          state.pt, log.jsonl, net.pt, done.json
     stage1.pt                both stage-1 nets, frozen (export.to_onnx checkpoint)
     stage2_inputs/           precomputed stage-1 outputs of the training patches
-    stage2[_<features>]/     state.pt, log.jsonl, stage2.pt, done.json
-    models[_<features>]/     stage1.onnx, stage2.onnx, manifest.json
-    eval[_<features>]/       predictions.jsonl, metrics.json
+    stage2_inputs_gt/        their ground-truth depth and normals (--stage2-inputs ground_truth)
+    stage2<suffix>/          state.pt, log.jsonl, stage2.pt, done.json
+    models<suffix>/          stage1.onnx, stage2.onnx, manifest.json
+    eval<suffix>/            predictions.jsonl, metrics.json
+
+The suffix names a stage-2 variant: ``_<features>`` for another feature set, ``_gt`` for a
+stage 2 trained on ground-truth depth and normals (``variant_suffix``).
 """
 
 from __future__ import annotations
@@ -105,6 +109,7 @@ class RecipeConfig:
     stage2_lr: float = 3e-4
     num_points: int = 512
     features: str = "full"
+    stage2_inputs: str = "estimated"
     # nets (None: the nets' default widths)
     depth_width: int | None = None
     normals_width: int | None = None
@@ -140,9 +145,9 @@ class Run:
         return Path(self.config.data_root).expanduser() if self.config.data_root else self.dir / "data"
 
     def variant(self, name: str) -> Path:
-        """``<name>`` for the full feature set, ``<name>_<features>`` for a variant."""
-        f = self.config.features
-        return self.dir / (name if f == "full" else f"{name}_{f}")
+        """``<name>`` for the full feature set on stage 1's outputs; ``_<features>`` is added for
+        another feature set and ``_gt`` for a stage 2 trained on ground-truth depth and normals."""
+        return self.dir / (name + s2.variant_suffix(self.config.features, self.config.stage2_inputs))
 
 
 def open_run(run_dir: str | os.PathLike, overrides: Mapping[str, Any], command: str) -> Run:
@@ -316,14 +321,16 @@ def _stage2_settings(c: RecipeConfig) -> s2.Stage2Settings:
 def step_stage2(run: Run, budget: Budget, stop: StopFlag, max_steps: int | None = None) -> bool:
     """Precompute the frozen stage-1 outputs once, then train stage 2 on them."""
     c = run.config
-    stage1, _ = load_checkpoint(run.dir / "stage1.pt", "stage1")
-    inputs = run.dir / "stage2_inputs"
+    gt = c.stage2_inputs == "ground_truth"
+    stage1 = None if gt else load_checkpoint(run.dir / "stage1.pt", "stage1")[0]
+    inputs = run.dir / ("stage2_inputs_gt" if gt else "stage2_inputs")
     windows = load_windows(run.dir / "cache" / "train")
     # Another seed than stage 1's: the views are fresh augmentations, not stage 1's first epochs.
     views = PatchDataset(windows, _geometry(c), _augment(c), c.seed + 1)
     torch.set_grad_enabled(False)
     try:
-        complete = s2.precompute_inputs(windows, stage1, inputs, views, NormConstants(), c.stage2_views, budget)
+        complete = s2.precompute_inputs(windows, stage1, inputs, views, NormConstants(), c.stage2_views, budget,
+                                        source=c.stage2_inputs)
     finally:
         torch.set_grad_enabled(True)
     if not complete:
@@ -350,6 +357,7 @@ def step_export(run: Run, budget: Budget, stop: StopFlag) -> bool:
         # Data provenance is read afresh from the data root: checkpoints of older runs may lack it.
         provenance={"trained": True, "data_seed": _data_seed(run), "data": _data_description(run),
                     "command": run.command, "active_point_features": train2["active_features"],
+                    "stage2_inputs": c.stage2_inputs,
                     "training": {"stage1": train1, "stage2": train2}},
         crop_scale=c.crop_scale, min_crop_px=c.min_crop_px, rgb_mean=norm.rgb_mean, rgb_std=norm.rgb_std,
         depth_norm=norm.depth_norm(),
@@ -411,7 +419,8 @@ def run_step(step: str, run: Run, budget: Budget, max_steps: int | None = None,
     chain: tuple[str, ...] = (step,)
     if step == "all":
         # The report sets the variants beside the full features: a variant's run leaves it to that one.
-        chain = ("data", "stage1", "stage2", "export", "eval") + (("report",) if run.config.features == "full" else ())
+        main = run.config.features == "full" and run.config.stage2_inputs == "estimated"
+        chain = ("data", "stage1", "stage2", "export", "eval") + (("report",) if main else ())
     with StopFlag() as stop:
         for name in chain:
             fn = {"data": step_data, "stage1": step_stage1, "stage2": step_stage2, "export": step_export,

@@ -7,8 +7,9 @@ metrics. It writes to ``<run>/report/``:
     frames.jsonl     per frame: every configuration's predictions and the frame's pixel sums
                      (the step resumes from it)
     report.json      the pose reports (per category and mean) and the pixel metrics
-    tables.md        Tables 1, 3, 4-5, 6, the per-category rows, and, where the models have a
-                     stage1_int8 graph, its accuracy beside fp32 (docs/PERFORMANCE.md)
+    tables.md        Tables 1, 3, 4-5, 6, the per-category rows, the per-axis errors and how
+                     well the confidences rank them (TransNet EST/EST and GT/GT), and, where the
+                     models have a stage1_int8 graph, its accuracy beside fp32 (docs/PERFORMANCE.md)
     plots/*.png      accuracy against the rotation, translation and IoU thresholds (TransNet EST/EST)
 
 Depth and normal metrics are pooled over the pixels of the instance masks in the 128 x 128
@@ -21,7 +22,6 @@ from __future__ import annotations
 import json
 from collections.abc import Mapping
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import cv2
@@ -29,6 +29,7 @@ import numpy as np
 
 from export.train.data import resolve_split, split_refs
 from export.train.loop import Budget, StopFlag, atomic_write_json, log, resume_records
+from export.train.stage2 import variant_suffix
 from transnet_infer.errors import InputError
 from transnet_infer.evaluation import (
     DepthAccumulator,
@@ -39,6 +40,7 @@ from transnet_infer.evaluation import (
     format_pose_report,
     markdown_table,
 )
+from transnet_infer.evaluation.axes import axis_instances, axis_report, format_axis_report
 from transnet_infer.io import ClearPoseDataset
 from transnet_infer.pipeline import crop
 
@@ -56,28 +58,32 @@ class Config:
     depth: str  # "EST": stage 1's completed depth; "GT": the ground-truth depth
     normals: str  # "EST" or "GT"
     precision: str = "fp32"  # of stage 1 ("int8": the models' stage1_int8 graph)
+    trained_on: str = "estimated"  # what stage 2 was trained on (the recipe's --stage2-inputs)
 
     @property
     def name(self) -> str:
-        return f"{self.features}{'-int8' if self.precision == 'int8' else ''}:{self.depth}/{self.normals}"
+        return f"{self.models}:{self.depth}/{self.normals}"
 
     @property
     def models(self) -> str:
-        """Key of the estimator: the feature variant, and the precision of its stage 1."""
-        return self.features + ("-int8" if self.precision == "int8" else "")
+        """Key of the estimator: the feature variant, what its stage 2 trained on, its stage-1 precision."""
+        return (self.features + ("-gt" if self.trained_on == "ground_truth" else "")
+                + ("-int8" if self.precision == "int8" else ""))
+
+    @property
+    def folder(self) -> str:
+        """The run's models folder of this configuration."""
+        return "models" + variant_suffix(self.features, self.trained_on)
 
 
 TRANSNET = Config("full", "EST", "EST")
 TRANSNET_INT8 = Config("full", "EST", "EST", "int8")
+TRAINED_ON_GT = Config("full", "GT", "GT", trained_on="ground_truth")
 CONFIGS = (TRANSNET, Config("full", "GT", "GT"), Config("full", "GT", "EST"), Config("full", "EST", "GT"),
-           Config("no_normals", "EST", "EST"), Config("depth_only", "EST", "EST"), TRANSNET_INT8)
+           Config("no_normals", "EST", "EST"), Config("depth_only", "EST", "EST"), TRANSNET_INT8, TRAINED_ON_GT)
 # Pixel metrics: (name, estimator key, what is scored)
 PIXEL_SETS = (("depth_raw", "full", "raw"), ("depth_completed", "full", "depth"), ("normals", "full", "normals"),
               ("depth_completed_int8", "full-int8", "depth"), ("normals_int8", "full-int8", "normals"))
-
-
-def models_dir(run_dir: Path, features: str) -> Path:
-    return run_dir / ("models" if features == "full" else f"models_{features}")
 
 
 def frame_record(frame, estimators: Mapping[str, Any], configs: tuple[Config, ...]) -> dict[str, Any]:
@@ -122,13 +128,17 @@ def frame_record(frame, estimators: Mapping[str, Any], configs: tuple[Config, ..
 
 
 def summarize(records: list[dict[str, Any]], configs: tuple[Config, ...]):
-    """The pose report of each configuration and the pooled pixel metrics of the records."""
+    """The pose report and the per-axis report of each configuration, and the pooled pixel
+    metrics of the records."""
     gt = [PoseRecord.make(r["frame"], g["object_id"], g["category"], g["R"], g["t"], g["size"])
           for r in records for g in r["ground_truth"]]
-    reports = {}
+    truth = [{"frame": r["frame"], **g} for r in records for g in r["ground_truth"]]
+    reports, axes = {}, {}
     for c in configs:
         preds = [{"frame": r["frame"], **o} for r in records for o in r["predictions"][c.name]]
         reports[c.name] = evaluate_poses(gt, preds)
+        lines = [{"frame": r["frame"], "objects": r["predictions"][c.name]} for r in records]
+        axes[c.name] = axis_report(axis_instances(truth, lines))
     pixels = {}
     for name, _, scored in PIXEL_SETS:
         if not records or name not in records[0]["pixels"]:
@@ -138,14 +148,14 @@ def summarize(records: list[dict[str, Any]], configs: tuple[Config, ...]):
         for r in records:
             total.merge(cls.from_state(r["pixels"][name]))
         pixels[name] = total.result()
-    return reports, pixels
+    return reports, axes, pixels
 
 
 def _row(label: str, report, keys) -> list[str]:
     return [label, *(f"{report.mean[k]:.1f}" for k in keys)]
 
 
-def tables(reports: Mapping[str, Any], pixels: Mapping[str, Any]) -> str:
+def tables(reports: Mapping[str, Any], axes: Mapping[str, Any], pixels: Mapping[str, Any]) -> str:
     """The Markdown of the report's tables (mean over categories, percent of instances)."""
     def have(*names: str) -> bool:
         return all(n in reports for n in names)
@@ -167,9 +177,12 @@ def tables(reports: Mapping[str, Any], pixels: Mapping[str, Any]) -> str:
                                           "completed (stage 1)": pixels["depth_completed"]},
                                    normals={"estimated (stage 1)": pixels["normals"]}), ""]
     combos = [c for c in CONFIGS if c.features == "full" and c.precision == "fp32" and c.name in reports]
-    parts += ["Table 6: stage 2 fed ground-truth (GT) or estimated (EST) depth / normals", "",
+    parts += ["Table 6: stage 2 fed ground-truth (GT) or estimated (EST) depth / normals (trained on stage 1's "
+              "outputs unless the row says otherwise)", "",
               markdown_table(["depth / normals", *TABLE6_KEYS],
-                             [_row(f"{c.depth}/{c.normals}", reports[c.name], TABLE6_KEYS) for c in combos]), ""]
+                             [_row(f"{c.depth}/{c.normals}" + (", trained on GT" if c.trained_on == "ground_truth"
+                                                              else ""), reports[c.name], TABLE6_KEYS)
+                              for c in combos]), ""]
     if have(TRANSNET.name, TRANSNET_INT8.name) and "depth_completed_int8" in pixels:
         fp32, int8 = pixels["depth_completed"], pixels["depth_completed_int8"]
         parts += ["int8 stage 1 against fp32 (EST/EST)", "",
@@ -181,6 +194,13 @@ def tables(reports: Mapping[str, Any], pixels: Mapping[str, Any]) -> str:
                   f"\nDepth MAE change fp32 -> int8: {100 * (int8.mae_m / fp32.mae_m - 1):+.1f} %", ""]
     if TRANSNET.name in reports:
         parts += ["Per category: TransNet EST/EST", "", format_pose_report(reports[TRANSNET.name], TABLE6_KEYS), ""]
+    for c in (TRANSNET, Config("full", "GT", "GT"), TRAINED_ON_GT):
+        if c.name in axes:
+            trained = ", stage 2 trained on GT" if c.trained_on == "ground_truth" else ""
+            parts += [f"Per axis: TransNet {c.depth}/{c.normals}{trained} (x of two_fold categories up to x or -x; "
+                      "AUROC of each confidence for its axis within 10 deg, and of the instance confidence for "
+                      "10deg5cm)",
+                      "", format_axis_report(axes[c.name]), ""]
     return "\n".join(parts)
 
 
@@ -192,14 +212,15 @@ def step_report(run, budget: Budget, stop: StopFlag) -> bool:
     c = run.config
     out = run.dir / "report"
     out.mkdir(parents=True, exist_ok=True)
-    available = {f for f in {cfg.features for cfg in CONFIGS} if (models_dir(run.dir, f) / "manifest.json").exists()}
-    if "full" not in available:
+    folders = {cfg.models: cfg.folder for cfg in CONFIGS if cfg.precision == "fp32"}
+    available = {key for key, folder in folders.items() if (run.dir / folder / "manifest.json").exists()}
+    if TRANSNET.models not in available:
         raise InputError("--run-dir", f"{run.dir} has no exported models/ yet: run the export step first")
-    for f in sorted({cfg.features for cfg in CONFIGS} - available):
-        log(f"report: no {models_dir(run.dir, f).name}/ in the run: its rows are left out")
-    estimators = {f: Estimator(models_dir(run.dir, f), threads=c.threads, seed=c.seed) for f in available}
-    if estimators["full"].manifest.stage1_int8 is not None:
-        estimators[TRANSNET_INT8.models] = Estimator(models_dir(run.dir, "full"), threads=c.threads, seed=c.seed,
+    for key in sorted(set(folders) - available):
+        log(f"report: no {folders[key]}/ in the run: its rows are left out")
+    estimators = {key: Estimator(run.dir / folders[key], threads=c.threads, seed=c.seed) for key in available}
+    if estimators[TRANSNET.models].manifest.stage1_int8 is not None:
+        estimators[TRANSNET_INT8.models] = Estimator(run.dir / TRANSNET.folder, threads=c.threads, seed=c.seed,
                                                      precision="int8")
     configs = tuple(cfg for cfg in CONFIGS if cfg.models in estimators)
     path = out / FRAMES_FILE
@@ -221,14 +242,15 @@ def step_report(run, budget: Budget, stop: StopFlag) -> bool:
             f.write(json.dumps(record) + "\n")
             f.flush()
     records = list(done.values())
-    reports, pixels = summarize(records, configs)
+    reports, axes, pixels = summarize(records, configs)
     atomic_write_json(out / "report.json", {
-        "frames": len(records), "models": {f: str(models_dir(run.dir, f)) for f in sorted(available)},
+        "frames": len(records), "models": {key: folders[key] for key in sorted(available)},
         "configurations": [cfg.name for cfg in configs],
         "poses": {name: {k: v for k, v in r.to_dict().items() if k != "instances"} for name, r in reports.items()},
+        "axes": {name: a.to_dict() for name, a in axes.items()},
         "pixels": {name: m.to_dict() for name, m in pixels.items()},
     })
-    text = tables(reports, pixels)
+    text = tables(reports, axes, pixels)
     (out / "tables.md").write_text(text)
     write_plots(reports[TRANSNET.name], out / "plots")
     log(f"report: {len(records)} frames -> {out}")

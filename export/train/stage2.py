@@ -137,16 +137,30 @@ def stage2_targets(R: np.ndarray, t: np.ndarray, size: np.ndarray, category_id: 
 # ---------------------------------------------------------------- precomputed stage-1 outputs
 
 
+STAGE2_INPUTS = ("estimated", "ground_truth")
+
+
+def variant_suffix(features: str, stage2_inputs: str) -> str:
+    """The folder suffix of a stage-2 variant in a run folder: ``_<features>`` for
+    another feature set, ``_gt`` for a stage 2 trained on ground-truth inputs."""
+    return ("" if features == "full" else f"_{features}") + ("_gt" if stage2_inputs == "ground_truth" else "")
+
+
 def precompute_inputs(
     windows: Sequence[InstanceWindow], stage1, out_dir: str | os.PathLike, dataset: PatchDataset,
-    norm: NormConstants, views: int, budget: Budget | None = None, chunk: int = 64,
+    norm: NormConstants, views: int, budget: Budget | None = None, chunk: int = 64, source: str = "estimated",
 ) -> bool:
-    """Run the frozen stage-1 net once over ``views`` augmented patches of every instance.
+    """Depth and normals of ``views`` augmented patches of every instance, for stage 2.
 
-    View v of item i is ``dataset.patch(v, i)`` (the seed of ``dataset`` fixes it); chunks of
-    ``chunk`` items are written as folders of ``.npy`` files renamed into place whole, so an
-    interrupted run resumes with the missing chunks. Returns False when the budget ran out.
+    ``source`` "estimated" runs the frozen stage-1 net once over the patches; "ground_truth"
+    takes the patches' true depth and normals instead (``stage1`` is then unused: the paper's
+    stage 2 trained on ground-truth inputs, its Table 6). View v of item i is
+    ``dataset.patch(v, i)`` (the seed of ``dataset`` fixes it); chunks of ``chunk`` items are
+    written as folders of ``.npy`` files renamed into place whole, so an interrupted run resumes
+    with the missing chunks. Returns False when the budget ran out.
     """
+    if source not in STAGE2_INPUTS:
+        raise InputError("stage2_inputs", f"must be one of {STAGE2_INPUTS}, got {source!r}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     for v in range(views):
@@ -158,7 +172,11 @@ def precompute_inputs(
                 return False
             items = range(start, min(start + chunk, len(windows)))
             patches = [dataset.patch(v, i) for i in items]
-            depth, normals = predict_stage1(stage1, patches, norm)
+            if source == "ground_truth":
+                depth = np.stack([q.depth_true for q in patches])
+                normals = np.stack([q.normals_true for q in patches])
+            else:
+                depth, normals = predict_stage1(stage1, patches, norm)
             ws = [windows[i] for i in items]
             ok = _sampleable(np.stack([q.mask for q in patches]), depth, normals)
             arrays = {

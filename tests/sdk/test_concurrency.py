@@ -1,7 +1,8 @@
 """One Estimator shared by threads gives, bit for bit, the answers of a sequential run.
 
 The Estimator's docstring promises that one instance may be shared by any number of threads
-(no state between calls; onnxruntime sessions allow concurrent ``run``). Eight threads each run
+(no state between calls; onnxruntime sessions allow concurrent ``run``, OpenVINO gives each
+thread an infer request of its own); on every backend and precision (tests/backends.py). Eight threads each run
 a different frame many times, started together by a barrier so that their onnxruntime calls
 overlap, and every answer must equal the sequential one exactly (``predict --workers 2`` against
 ``--workers 1`` is tests/test_cli.py's). ``TRANSNET_THREAD_REPEATS`` sets the repetitions per
@@ -16,6 +17,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
+from backends import RUNTIMES
 
 from transnet_infer import Estimator
 
@@ -48,9 +50,11 @@ def fingerprint(result) -> tuple:
                   e.z_confidence, e.x_confidence) for e in result.instances) + tuple(result.skipped)
 
 
-@pytest.fixture(scope="module")
-def shared() -> Estimator:
-    return Estimator()  # onnxruntime's default intra-op threads: concurrent runs share its pool
+@pytest.fixture(scope="module", params=RUNTIMES)
+def shared(request) -> Estimator:
+    backend, precision = request.param
+    # The backend's default intra-op threads: concurrent runs share its pool.
+    return Estimator(backend=backend, precision=precision)
 
 
 def test_threads_sharing_one_estimator_match_a_sequential_run_bit_for_bit(shared):
@@ -70,9 +74,11 @@ def test_threads_sharing_one_estimator_match_a_sequential_run_bit_for_bit(shared
         assert mismatches == 0, f"frame {i}: {mismatches} of {REPEATS} concurrent answers differ from sequential"
 
 
-def test_threads_with_different_frames_and_chunking_do_not_mix_instances():
+@pytest.mark.parametrize("runtime", RUNTIMES)
+def test_threads_with_different_frames_and_chunking_do_not_mix_instances(runtime):
     """Chunked graph calls from several threads: each thread gets back its own instances, in its order."""
-    est = Estimator(chunk_size=1, threads=1)
+    backend, precision = runtime
+    est = Estimator(chunk_size=1, threads=1, backend=backend, precision=precision)
     frames = [make_frame(i) for i in range(4)]
     expected = [fingerprint(est.estimate(*f)) for f in frames]
     with ThreadPoolExecutor(4) as pool:

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import onnx
 import pytest
+from backends import BACKENDS
 from modelfolders import copy_models, edit_manifest
 
 from transnet_infer import Estimator, ModelError
@@ -27,6 +28,12 @@ def models(tmp_path) -> Path:
     return copy_models(tmp_path / "models")
 
 
+@pytest.fixture(params=BACKENDS)
+def backend(request) -> str:
+    """Every check holds on every backend: each compiles the bytes it hashed and checks what it compiled."""
+    return request.param
+
+
 def rehash(folder: Path) -> None:
     """Make the manifest's hashes match the graphs again: only the content checks are left."""
     def update(d):
@@ -36,28 +43,28 @@ def rehash(folder: Path) -> None:
     edit_manifest(folder, update)
 
 
-def refused(folder: Path, file: str, match: str) -> ModelError:
+def refused(folder: Path, file: str, match: str, backend: str) -> ModelError:
     with pytest.raises(ModelError, match=match) as info:
-        Estimator(folder)
+        Estimator(folder, backend=backend)
     assert Path(info.value.path).name == file, str(info.value)
     return info.value
 
 
-def test_graphs_swapped_with_hashes_updated(models):
+def test_graphs_swapped_with_hashes_updated(backend, models):
     (models / "stage1.onnx").rename(models / "tmp.onnx")
     (models / "stage2.onnx").rename(models / "stage1.onnx")
     (models / "tmp.onnx").rename(models / "stage2.onnx")
     rehash(models)
-    refused(models, "stage1.onnx", "inputs")
+    refused(models, "stage1.onnx", "inputs", backend)
 
 
-def test_manifest_entries_swapped(models):
+def test_manifest_entries_swapped(backend, models):
     def swap(d):
         d["stage1"]["file"], d["stage2"]["file"] = d["stage2"]["file"], d["stage1"]["file"]
         d["stage1"]["sha256"], d["stage2"]["sha256"] = d["stage2"]["sha256"], d["stage1"]["sha256"]
 
     edit_manifest(models, swap)
-    refused(models, "stage2.onnx", "inputs")
+    refused(models, "stage2.onnx", "inputs", backend)
 
 
 def _rewrite_metadata(path: Path, change) -> None:
@@ -81,27 +88,27 @@ def _rewrite_metadata(path: Path, change) -> None:
     ],
     ids=["stripped", "no-manifest", "wrong-stage", "other-patch-size"],
 )
-def test_metadata_edited_with_hash_updated(models, change, match):
+def test_metadata_edited_with_hash_updated(backend, models, change, match):
     _rewrite_metadata(models / "stage2.onnx", change)
     rehash(models)
-    refused(models, "stage2.onnx", match)
+    refused(models, "stage2.onnx", match, backend)
 
 
-def test_sha256_mismatch_and_truncation_name_the_graph(models):
+def test_sha256_mismatch_and_truncation_name_the_graph(backend, models):
     path = models / "stage1.onnx"
     path.write_bytes(path.read_bytes()[:-1])
-    refused(models, "stage1.onnx", "sha256")
+    refused(models, "stage1.onnx", "sha256", backend)
     rehash(models)
-    refused(models, "stage1.onnx", "cannot load")
+    refused(models, "stage1.onnx", "cannot load", backend)
 
 
 @pytest.mark.parametrize("field", ["num_points", "point_features", "stage2", "format_version"])
-def test_manifest_field_missing_at_estimator(models, field):
+def test_manifest_field_missing_at_estimator(backend, models, field):
     edit_manifest(models, lambda d: d.pop(field))
-    refused(models, "manifest.json", f"'{field}' is missing")
+    refused(models, "manifest.json", f"'{field}' is missing", backend)
 
 
-def test_point_features_reordered_everywhere(models):
+def test_point_features_reordered_everywhere(backend, models):
     """A manifest and graphs that agree on another feature order are refused by the runtime."""
     order = ["r", "g", "b", "depth", "rx", "ry", "rz", "nx", "ny", "nz"]
     edit_manifest(models, lambda d: d.update(point_features=order))
@@ -110,12 +117,12 @@ def test_point_features_reordered_everywhere(models):
             {**json.loads(p[METADATA_MANIFEST_KEY]), "point_features": order})}))
     rehash(models)
     with pytest.raises(ModelError, match="point_features") as info:
-        Estimator(models)
+        Estimator(models, backend=backend)
     assert Path(info.value.path).name == "models"
 
 
 @pytest.mark.parametrize("kind", ["dotdot", "absolute", "symlink-file", "symlink-folder"])
-def test_nothing_is_loaded_from_outside_the_folder(models, tmp_path, kind):
+def test_nothing_is_loaded_from_outside_the_folder(backend, models, tmp_path, kind):
     outside = tmp_path / "outside"
     outside.mkdir()
     shutil.copy(models / "stage1.onnx", outside / "x.onnx")
@@ -131,12 +138,12 @@ def test_nothing_is_loaded_from_outside_the_folder(models, tmp_path, kind):
         name = "sub/x.onnx"
     edit_manifest(models, lambda d: d["stage1"].update(file=name))
     with pytest.raises(ModelError, match="outside the model folder|absolute path"):
-        Estimator(models)
+        Estimator(models, backend=backend)
 
 
-def test_graph_with_other_input_shape(models):
+def test_graph_with_other_input_shape(backend, models):
     model = onnx.load(str(models / "stage1.onnx"))
     model.graph.input[0].type.tensor_type.shape.dim[2].dim_value = 64
     onnx.save(model, str(models / "stage1.onnx"))
     rehash(models)
-    refused(models, "stage1.onnx", "has shape|cannot load")
+    refused(models, "stage1.onnx", "has shape|cannot load", backend)

@@ -15,6 +15,7 @@ import warnings
 
 import numpy as np
 import pytest
+from backends import RUNTIMES
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
@@ -27,9 +28,10 @@ ARGUMENTS = {"rgb", "depth", "depth_unit", "K", "masks", "categories", "scores"}
 CATEGORY_NAMES = ("bottle", "bowl", "container", "tableware", "water_cup", "wine_cup")
 
 
-@pytest.fixture(scope="module")
-def est() -> Estimator:
-    return Estimator(threads=1)
+@pytest.fixture(scope="module", params=RUNTIMES)
+def est(request) -> Estimator:
+    backend, precision = request.param
+    return Estimator(threads=1, backend=backend, precision=precision)
 
 
 def intrinsics(h: int, w: int) -> np.ndarray:

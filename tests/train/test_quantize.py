@@ -20,7 +20,7 @@ from export.quantize import INT8_FILE, add_int8_graph, calibration_feeds, output
 from export.to_onnx import export_models, sha256_of
 from transnet_infer.categories import CATEGORIES
 from transnet_infer.cli import main as cli_main
-from transnet_infer.errors import ModelError
+from transnet_infer.errors import InputError, ModelError
 from transnet_infer.estimator import Estimator
 from transnet_infer.io import ClearPoseDataset
 from transnet_infer.models import INT8_ENTRY, ModelSet, load_manifest
@@ -180,7 +180,7 @@ def test_int8_without_graph_or_bad_precision_is_refused(folders):
     fp32, _ = folders
     with pytest.raises(ModelError, match="precision 'int8' needs a 'stage1_int8' graph entry"):
         Estimator(fp32, precision="int8")
-    with pytest.raises(ModelError, match="precision must be one of"):
+    with pytest.raises(InputError, match="precision: must be one of"):
         ModelSet(fp32, precision="fp16")
 
 

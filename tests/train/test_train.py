@@ -222,6 +222,22 @@ def stage2_inputs(tiny, tmp_path_factory):
     return out, sizes, windows
 
 
+def test_ground_truth_inputs_are_the_patches_true_depth_and_normals(tiny, tmp_path):
+    _, windows = tiny
+    ds = PatchDataset(windows[:5], PatchGeometry(P), AugmentConfig(), seed=4)
+    assert s2.precompute_inputs(windows[:5], None, tmp_path, ds, NormConstants(), views=2, chunk=3,
+                                source="ground_truth")
+    chunk = tmp_path / "v01_0000003"
+    for j, item in enumerate((3, 4)):
+        patch = ds.patch(1, item)
+        np.testing.assert_array_equal(np.load(chunk / "depth.npy")[j], patch.depth_true)
+        np.testing.assert_array_equal(np.load(chunk / "normals.npy")[j], patch.normals_true)
+    with pytest.raises(InputError, match="stage2_inputs"):
+        s2.precompute_inputs(windows[:1], None, tmp_path / "x", ds, NormConstants(), views=1, source="gt")
+    assert s2.variant_suffix("no_normals", "ground_truth") == "_no_normals_gt"
+    assert s2.variant_suffix("full", "estimated") == ""
+
+
 def test_stage2_targets_reconstruct_the_pose(stage2_inputs):
     """Independent check: t0 by back-projecting the sampled pixels with inv(K); then
     t0 + t_res, mean + s_res and [x, z x x, z] give back the instance's t, size and R."""
@@ -353,9 +369,15 @@ def test_recipe_all_steps_on_the_tiny_set(tiny, tmp_path):
     metrics = json.loads((run / "eval_no_normals" / "metrics.json").read_text())
     assert set(metrics["mean"]) >= {"3D25", "5deg5cm"}
     assert not (run / "report").exists()  # a variant's run leaves the report to the full one
-    assert train_main(["all", "--run-dir", str(run), "--features", "full"]) == 0
+    # A stage 2 trained on ground-truth depth and normals (the paper's Table 6): its own folders.
+    assert train_main(["all", "--run-dir", str(run), "--features", "full", "--stage2-inputs", "ground_truth"]) == 0
+    gt_manifest = json.loads((run / "models_gt" / "manifest.json").read_text())
+    assert gt_manifest["provenance"]["stage2_inputs"] == "ground_truth"
+    assert (run / "eval_gt" / "metrics.json").exists() and not (run / "report").exists()
+    assert train_main(["all", "--run-dir", str(run), "--stage2-inputs", "estimated"]) == 0
     report = json.loads((run / "report" / "report.json").read_text())
-    assert set(report["poses"]) == {"full:EST/EST", "full:GT/GT", "full:GT/EST", "full:EST/GT", "no_normals:EST/EST"}
+    assert set(report["poses"]) == {"full:EST/EST", "full:GT/GT", "full:GT/EST", "full:EST/GT", "no_normals:EST/EST",
+                                    "full-gt:GT/GT"}
     # The report's TransNet row and the eval step agree: two paths over the same frames.
     full_eval = json.loads((run / "eval" / "metrics.json").read_text())
     assert report["poses"]["full:EST/EST"]["mean"] == pytest.approx(full_eval["mean"], nan_ok=True)
@@ -364,6 +386,10 @@ def test_recipe_all_steps_on_the_tiny_set(tiny, tmp_path):
     assert pixels["depth_raw"]["n_pixels"] == pixels["depth_completed"]["n_pixels"] > 0
     tables = (run / "report" / "tables.md").read_text()
     assert "Table 3" in tables and "Table 6" in tables and "Table 1" not in tables  # no depth-only models
+    assert "Per axis: TransNet EST/EST" in tables and "Per axis: TransNet GT/GT" in tables
+    assert "GT/GT, trained on GT" in tables and "Per axis: TransNet GT/GT, stage 2 trained on GT" in tables
+    axes = report["axes"]["full:EST/EST"]
+    assert 0 < axes["mean"]["n"] == sum(d["n"] for d in axes["per_category"].values())
     assert sorted(p.name for p in (run / "report" / "plots").iterdir()) == sorted(c[3] for c in CURVES)
     frames = (run / "report" / "frames.jsonl").read_text()
     assert train_main(["report", "--run-dir", str(run)]) == 0  # resumes: nothing to redo

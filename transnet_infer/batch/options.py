@@ -59,6 +59,7 @@ class PredictOptions:
     num_points: int | None = None
     seed: int = 0
     precision: str = "fp32"
+    backend: str = "onnxruntime"
     workers: int = 1
     progress: bool = False
     ray: RayOptions | None = None  # None: the local engine; else Ray (batch/ray.py, docs/SCALING.md)
@@ -130,6 +131,6 @@ def make_estimator(opts: PredictOptions, threads: int | None):
 
     try:
         return Estimator(opts.models, providers=opts.providers, threads=threads, num_points=opts.num_points,
-                         seed=opts.seed, precision=opts.precision)
+                         seed=opts.seed, precision=opts.precision, backend=opts.backend)
     except TransNetError as exc:
         raise SetupError(str(exc)) from exc

@@ -153,6 +153,7 @@ def predict_dataset(
     num_points: int | None = None,
     seed: int = 0,
     precision: str = "fp32",
+    backend: str = "onnxruntime",
     workers: int = 1,
     actors: int | None = None,
     batch_size: int = DEFAULT_BATCH_SIZE,
@@ -199,6 +200,7 @@ def predict_dataset(
     opts = PredictOptions(
         input=Path(input), out=Path(out), vis=vis, bop=bop, overwrite=overwrite, fail_fast=fail_fast,
         models=Path(models) if models is not None else None, providers=providers, threads=threads,
-        num_points=num_points, seed=seed, precision=precision, workers=workers, progress=progress, ray=ray,
+        num_points=num_points, seed=seed, precision=precision, backend=backend, workers=workers, progress=progress,
+        ray=ray,
     )
     return run_predict(opts, out_stream=out_stream or sys.stdout, err_stream=err_stream or sys.stderr)

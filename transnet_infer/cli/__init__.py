@@ -57,8 +57,15 @@ def _estimator_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--num-points", type=_positive_int, metavar="N",
                         help="points sampled per instance (default: the manifest's num_points)")
     parser.add_argument("--seed", type=_non_negative_int, default=0, help="seed of the point sampling (default 0)")
-    parser.add_argument("--precision", choices=("fp32", "int8"), default="fp32",
-                        help="int8: run stage 1 through the model folder's quantised stage1_int8 graph "
+    _backend_options(parser)
+
+
+def _backend_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--backend", choices=("onnxruntime", "openvino"), default="onnxruntime",
+                        help="what runs the graphs; openvino needs the [openvino] extra (default onnxruntime)")
+    parser.add_argument("--precision", choices=("fp32", "bf16", "int8"), default="fp32",
+                        help="bf16: both graphs in bf16 (--backend openvino, a CPU with AMX or AVX-512 BF16); "
+                             "int8: stage 1 through the model folder's quantised stage1_int8 graph "
                              "(docs/PERFORMANCE.md; default fp32)")
 
 
@@ -110,6 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
                             description="Print versions, the model folder with file hashes, the manifest "
                                         "(summarised) and onnxruntime providers (available and active).")
     _model_options(p)
+    _backend_options(p)
     p.add_argument("--json", action="store_true", help="print the same as one JSON object")
 
     p = commands.add_parser("check", help="run the bundled example scene and verify the answers",
@@ -136,7 +144,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command == "info":
         from .info import run_info
 
-        return run_info(args.models, args.providers, as_json=args.json)
+        return run_info(args.models, args.providers, as_json=args.json, backend=args.backend,
+                        precision=args.precision)
     from .check import run_check
 
     return run_check(args)

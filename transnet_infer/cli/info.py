@@ -1,4 +1,5 @@
-"""``transnet-infer info``: versions, the model folder, its files and hashes, the manifest, providers."""
+"""``transnet-infer info``: versions, the CPU's matrix engines, the model folder with its files and
+hashes, the manifest, the backend and precision pairs that can run, and what runs."""
 
 from __future__ import annotations
 
@@ -20,16 +21,47 @@ def _version(module: str) -> str:
         return "not installed"
 
 
-def gather(models: Path | None, providers: Sequence[str] | None) -> dict[str, Any]:
-    """Everything ``info`` prints, as a dictionary; ``problems`` lists what is wrong."""
+def _distribution(name: str) -> str:
+    """A package's installed version without importing it (OpenVINO takes 0.2 s to import)."""
+    from importlib import metadata
+
+    try:
+        return metadata.version(name)
+    except metadata.PackageNotFoundError:
+        return "not installed"
+
+
+def _cpu_model() -> str | None:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.partition(":")[2].strip()
+    except OSError:
+        pass
+    return platform.processor() or None
+
+
+def gather(
+    models: Path | None, providers: Sequence[str] | None, backend: str = "onnxruntime", precision: str = "fp32"
+) -> dict[str, Any]:
+    """Everything ``info`` prints, as a dictionary; ``problems`` lists what is wrong.
+
+    ``backend`` and ``precision`` are what ``runtime`` loads and describes (the Estimator's defaults
+    unless given).
+    """
     import onnxruntime as ort
 
+    from ..backends import available_pairs, cpu_flags
     from ..models import GRAPH_ENTRIES, MANIFEST_NAME, default_model_dir, load_manifest, sha256_file
 
     info: dict[str, Any] = {
         "versions": {"transnet-infer": __version__, "python": platform.python_version(), "numpy": _version("numpy"),
-                     "opencv": _version("cv2"), "onnxruntime": ort.__version__},
+                     "opencv": _version("cv2"), "onnxruntime": ort.__version__, "openvino": _distribution("openvino")},
+        # None where /proc/cpuinfo cannot be read (not Linux): the pairs below still say what runs.
+        "cpu": {"model": _cpu_model(), "flags": cpu_flags()},
         "providers": {"available": ort.get_available_providers(), "active": None},
+        "runtime": None,
         "problems": [],
     }
     try:
@@ -65,17 +97,25 @@ def gather(models: Path | None, providers: Sequence[str] | None) -> dict[str, An
                        for c in manifest.categories],
         "provenance": dict(manifest.provenance),
     }
+    info["available"] = available_pairs(manifest.stage1_int8 is not None)
     try:
         from ..models import ModelSet
 
-        info["providers"]["active"] = list(ModelSet(folder, providers=providers).providers)
+        ms = ModelSet(folder, providers=providers, backend=backend, precision=precision)
     except TransNetError as exc:
         info["problems"].append(str(exc))
+        return info
+    info["providers"]["active"] = list(ms.providers) or None
+    info["runtime"] = {"backend": ms.backend, "precision": ms.precision, "device": ms.device, "stages": ms.stages}
     return info
 
 
 def _text(info: dict[str, Any]) -> str:
     lines = ["versions: " + ", ".join(f"{k} {v}" for k, v in info["versions"].items())]
+    cpu = info["cpu"]
+    flags = cpu["flags"]
+    have = "unknown (no /proc/cpuinfo)" if flags is None else (" ".join(f for f, on in flags.items() if on) or "none")
+    lines.append(f"cpu: {cpu['model'] or 'unknown'}; matrix-engine flags: {have}")
     lines.append(f"model folder: {info.get('model_dir', '(none found)')}")
     for f in info.get("files", ()):
         state = "" if f["expected"] is None else ("  ok" if f["sha256"] == f["expected"] else "  MISMATCH")
@@ -94,13 +134,26 @@ def _text(info: dict[str, Any]) -> str:
         if "command" in p:
             lines.append(f"  command: {p['command']}")
     lines.append(f"providers available: {', '.join(info['providers']['available'])}")
-    lines.append(f"providers active: {', '.join(info['providers']['active'] or ['(models not loaded)'])}")
+    for backend, pairs in info.get("available", {}).items():
+        lines.append(f"  {backend}: " + "; ".join(f"{p} {why}" for p, why in pairs.items()))
+    rt = info["runtime"]
+    if rt is None:
+        lines.append("runs: (models not loaded)")
+    else:
+        stages = ", ".join(f"{k} {v['graph']} in {v['precision']}" for k, v in rt["stages"].items())
+        lines.append(f"runs: backend {rt['backend']}, precision {rt['precision']}, device {rt['device']}: {stages}")
     lines += [f"problem: {p}" for p in info["problems"]]
     return "\n".join(lines)
 
 
-def run_info(models: Path | None, providers: Sequence[str] | None, as_json: bool = False) -> int:
-    """Print the info; exit 1 when the models cannot be used."""
-    info = gather(models, providers)
+def run_info(
+    models: Path | None,
+    providers: Sequence[str] | None,
+    as_json: bool = False,
+    backend: str = "onnxruntime",
+    precision: str = "fp32",
+) -> int:
+    """Print the info; exit 1 when the models cannot be used (with this backend and precision)."""
+    info = gather(models, providers, backend, precision)
     print(json.dumps(info, indent=1) if as_json else _text(info), file=sys.stdout)
     return EXIT_FAILED if info["problems"] else EXIT_OK

@@ -28,6 +28,7 @@ def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     return run_predict(PredictOptions(
         input=args.input, out=args.out, vis=args.vis, bop=args.bop, overwrite=args.overwrite,
         fail_fast=args.fail_fast, models=args.models, providers=args.providers, threads=args.threads,
-        num_points=args.num_points, seed=args.seed, precision=args.precision, workers=args.workers,
+        num_points=args.num_points, seed=args.seed, precision=args.precision, backend=args.backend,
+        workers=args.workers,
         progress=sys.stdout.isatty() and not args.no_progress, ray=_ray_options(parser, args),
     ))

@@ -1,0 +1,147 @@
+"""The backend and precision choice: defaults, errors naming the argument, agreement, memory, info.
+
+The reliability tests (bad input, threads, tampered folders) run on every backend through
+tests/backends.py; this file checks what is particular to the choice itself.
+"""
+
+from __future__ import annotations
+
+import json
+import resource
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from backends import BACKENDS, RUNTIMES
+
+from transnet_infer import Estimator, InputError, ModelError, backends
+from transnet_infer.cli.info import gather
+from transnet_infer.models import ModelSet, sha256_bytes
+
+H, W = 120, 160
+K = np.array([[150.0, 0.0, 79.5], [0.0, 150.0, 59.5], [0.0, 0.0, 1.0]])
+
+
+def frame(i: int, n: int):
+    """A frame with ``n`` instances (1..6) whose colours and depths depend on ``i``."""
+    rng = np.random.default_rng(i)
+    rgb = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
+    depth = rng.uniform(0.5, 1.5, (H, W)).astype(np.float32)
+    label = np.zeros((H, W), np.int32)
+    for k in range(n):
+        r, c = divmod(k, 3)
+        label[10 + 55 * r : 50 + 55 * r, 10 + 50 * c : 50 + 50 * c] = k + 1
+    cats = {k + 1: ("bottle", "bowl", "container", "tableware", "water_cup", "wine_cup")[(i + k) % 6] for k in range(n)}
+    return rgb, depth, K, label, cats
+
+
+def test_default_is_onnxruntime_fp32_and_never_imports_openvino():
+    code = (
+        "import sys, transnet_infer; from transnet_infer import Estimator; e = Estimator(); "
+        "print(e.backend, e.precision, 'openvino' in sys.modules, sorted(e.stages))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["onnxruntime", "fp32", "False", "['stage1',", "'stage2']"]
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "argument"),
+    [
+        ({"precision": "bf16"}, "precision"),
+        ({"precision": "fp16"}, "precision"),
+        ({"backend": "tensorrt"}, "backend"),
+        ({"backend": "openvino", "providers": ["CPUExecutionProvider"]}, "providers"),
+    ],
+    ids=["bf16-on-onnxruntime", "unknown-precision", "unknown-backend", "providers-on-openvino"],
+)
+def test_combinations_that_cannot_run_name_the_argument(kwargs, argument):
+    with pytest.raises(InputError) as info:
+        Estimator(**kwargs)
+    assert info.value.argument == argument, str(info.value)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_int8_without_its_graph_says_so(backend):
+    with pytest.raises(ModelError, match="precision 'int8' needs a 'stage1_int8' graph"):
+        Estimator(backend=backend, precision="int8")
+
+
+def test_openvino_missing_names_the_extra():
+    # None in sys.modules makes `import openvino` fail as if the package were not installed.
+    code = (
+        "import sys; sys.modules['openvino'] = None\n"
+        "from transnet_infer import Estimator, MissingDependencyError\n"
+        "try:\n    Estimator(backend='openvino')\nexcept MissingDependencyError as e:\n    print(e)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert "backend='openvino' needs the 'openvino' package: pip install 'transnet-infer[openvino]'" in out
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_the_hashed_bytes_are_the_compiled_bytes(backend, monkeypatch):
+    seen = []
+    compile_graph = backends.compile_graph
+
+    def recording(name, data, path, *args):
+        seen.append((path.name, sha256_bytes(data)))
+        return compile_graph(name, data, path, *args)
+
+    monkeypatch.setattr(backends, "compile_graph", recording)
+    ms = ModelSet(backend=backend)
+    assert dict(seen) == {ms.manifest.stage1.file: ms.manifest.stage1.sha256,
+                          ms.manifest.stage2.file: ms.manifest.stage2.sha256}
+
+
+@pytest.mark.parametrize("runtime", RUNTIMES[1:])
+def test_openvino_agrees_with_onnxruntime(runtime):
+    """fp32 to float rounding; bf16 (8 bits of mantissa) to what the accuracy study allows."""
+    backend, precision = runtime
+    ref, other = Estimator(threads=1), Estimator(threads=1, backend=backend, precision=precision)
+    assert {s["precision"] for s in other.stages.values()} == {precision}
+    assert other.backend == "openvino" and other.device.startswith("CPU")
+    tol_t, tol_cos = (1e-5, 1 - 1e-6) if precision == "fp32" else (0.02, 0.98)
+    for i in range(3):
+        a, b = ref.estimate(*frame(i, 3)), other.estimate(*frame(i, 3))
+        assert [e.object_id for e in a.instances] == [e.object_id for e in b.instances]
+        for ea, eb in zip(a.instances, b.instances, strict=True):
+            assert np.abs(ea.t - eb.t).max() < tol_t
+            assert ea.R[:, 2] @ eb.R[:, 2] > tol_cos
+            assert np.abs(ea.size - eb.size).max() < tol_t
+
+
+@pytest.mark.parametrize("runtime", RUNTIMES)
+def test_memory_stays_bounded_over_many_calls(runtime):
+    """Frames of 1 to 6 instances in turn: after a warm-up (every batch size seen), RSS stops growing."""
+    backend, precision = runtime
+    est = Estimator(threads=1, backend=backend, precision=precision)
+    frames = [frame(i, 1 + i) for i in range(6)]
+
+    def rss_mib() -> float:
+        # Current RSS from /proc (ru_maxrss is a peak and would hide a leak's slope).
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * resource.getpagesize() / 2**20
+
+    for f in frames:
+        est.estimate(*f)
+    warm = rss_mib()
+    for f in frames * 3:
+        est.estimate(*f)
+    assert rss_mib() <= warm * 1.05 + 5, f"RSS grew from {warm:.0f} MiB to {rss_mib():.0f} MiB"
+
+
+def test_info_reports_cpu_pairs_and_what_runs():
+    info = json.loads(json.dumps(gather(None, None)))
+    assert info["problems"] == []
+    assert info["runtime"]["backend"] == "onnxruntime" and info["runtime"]["precision"] == "fp32"
+    assert set(info["available"]) == set(backends.BACKENDS)
+    assert info["available"]["onnxruntime"]["fp32"] == "yes"
+    assert info["available"]["onnxruntime"]["bf16"] != "yes"
+    flags = backends.cpu_flags()
+    assert info["cpu"]["flags"] == flags
+    assert flags is None or set(flags) == set(backends.CPU_FLAGS)
+
+
+def test_info_names_a_pair_that_cannot_run():
+    info = gather(None, None, backend="onnxruntime", precision="bf16")
+    assert info["runtime"] is None and info["problems"] and info["problems"][0].startswith("precision:")

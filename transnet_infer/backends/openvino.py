@@ -1,0 +1,119 @@
+"""OpenVINO backend (the optional ``[openvino]`` extra): fp32, bf16 and int8 on the CPU's matrix engines.
+
+Imported only when ``backend="openvino"`` is asked for (or ``info`` lists what is available),
+so the default runtime never loads it.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import MissingDependencyError, ModelError
+from . import TensorInfo, run_chunked
+
+try:
+    import openvino as ov
+except ImportError as exc:
+    raise MissingDependencyError("openvino", "openvino", "backend='openvino'") from exc
+
+DEVICE = "CPU"
+_HINTS = {"fp32": "f32", "bf16": "bf16"}
+_NAMES = {"f32": "fp32", "bf16": "bf16", "f16": "fp16"}
+_core: ov.Core | None = None
+_core_lock = threading.Lock()
+
+
+def core() -> ov.Core:
+    """The process's one OpenVINO Core (compiling on it from several threads is safe)."""
+    global _core
+    with _core_lock:
+        if _core is None:
+            _core = ov.Core()
+        return _core
+
+
+def bf16_capable() -> bool:
+    """Whether OpenVINO's CPU plugin has bf16 kernels on this CPU (AVX-512 BF16 or AMX-BF16)."""
+    return "BF16" in core().get_property(DEVICE, "OPTIMIZATION_CAPABILITIES")
+
+
+def version() -> str:
+    return ov.__version__
+
+
+def _tensors(ports) -> tuple[TensorInfo, ...]:
+    return tuple(
+        TensorInfo(p.get_any_name(), tuple(d.get_length() if d.is_static else -1 for d in p.get_partial_shape()),
+                   np.dtype(p.get_element_type().to_dtype()).name)
+        for p in ports
+    )
+
+
+class OpenVINOGraph:
+    """One graph compiled for the CPU, with a pool of infer requests.
+
+    An infer request holds its own input and output buffers, so a thread takes one from the pool
+    for the duration of a call; the pool grows only to the number of threads that ever ran at
+    once, which bounds its memory.
+    """
+
+    def __init__(self, data: bytes, path: Path, compute: str, threads: int | None):
+        c = core()
+        try:
+            # From memory: the bytes that were hashed are the bytes compiled.
+            model = c.read_model(model=data)
+        except Exception as e:  # OpenVINO raises RuntimeError subclasses of its own for bad graphs
+            raise ModelError(path, f"OpenVINO cannot load the graph: {e}") from e
+        self.inputs = _tensors(model.inputs)
+        self.outputs = _tensors(model.outputs)
+        # ONNX metadata_props land in the model's runtime info under "framework".
+        keys = list(model.get_rt_info()["framework"]) if model.has_rt_info("framework") else []
+        self.metadata: Mapping[str, str] = {k: model.get_rt_info(["framework", k]).astype(str) for k in keys}
+        config = {
+            # Explicit also for fp32: on a CPU with bf16, OpenVINO's default is bf16.
+            "INFERENCE_PRECISION_HINT": _HINTS[compute],
+            "PERFORMANCE_HINT": "LATENCY",
+            # One stream: one copy of the graph, the same kernels for every call, hence bit-identical
+            # answers whichever thread asks.
+            "NUM_STREAMS": "1",
+        }
+        if threads is not None:
+            config["INFERENCE_NUM_THREADS"] = threads
+        try:
+            self._compiled = c.compile_model(model, DEVICE, config)
+        except Exception as e:
+            raise ModelError(path, f"OpenVINO cannot compile the graph: {e}") from e
+        hint = self._compiled.get_property("INFERENCE_PRECISION_HINT")
+        self.precision = _NAMES.get(hint.get_type_name(), hint.get_type_name())
+        self.device = f"{DEVICE} ({c.get_property(DEVICE, 'FULL_DEVICE_NAME')})"
+        self._names = [o.name for o in self.outputs]
+        self._ports = list(self._compiled.outputs)
+        self._idle: list = []
+        self._lock = threading.Lock()
+
+    @contextmanager
+    def _request(self) -> Iterator:
+        with self._lock:
+            req = self._idle.pop() if self._idle else None
+        if req is None:
+            req = self._compiled.create_infer_request()
+        try:
+            yield req
+        finally:
+            with self._lock:
+                self._idle.append(req)
+
+    def _call(self, part: dict[str, np.ndarray]) -> list[np.ndarray]:
+        with self._request() as req:
+            # share_outputs=False (the default): the results are copies, valid after the request
+            # goes back to the pool.
+            result = req.infer(part, share_inputs=True)
+            return [result[p] for p in self._ports]
+
+    def run(self, feeds: Mapping[str, np.ndarray], chunk: int) -> dict[str, np.ndarray]:
+        return run_chunked(self._call, self._names, feeds, chunk)
