@@ -99,6 +99,9 @@ class PointformerNet(nn.Module):
         Hidden width of each decoder.
     num_categories : int
         Length of the one-hot input; SPEC's table has 6.
+    point_dim : int
+        Features per point that reach the transformer: the graph's 10, or more when a wrapper
+        derives features of its own from them first (``export.nets.point_inputs``).
     """
 
     def __init__(
@@ -110,18 +113,22 @@ class PointformerNet(nn.Module):
         global_dim: int = 256,
         decoder_dim: int = 128,
         num_categories: int = len(CATEGORIES),
+        point_dim: int = NUM_POINT_FEATURES,
     ):
         super().__init__()
         check_positive_ints(
             dim=dim, blocks=blocks, heads=heads, ffn_mult=ffn_mult, global_dim=global_dim,
-            decoder_dim=decoder_dim, num_categories=num_categories,
+            decoder_dim=decoder_dim, num_categories=num_categories, point_dim=point_dim,
         )
         self.config = {
             "dim": dim, "blocks": blocks, "heads": heads, "ffn_mult": ffn_mult,
             "global_dim": global_dim, "decoder_dim": decoder_dim, "num_categories": num_categories,
         }
+        # Recorded only when it differs, so that checkpoints of 10-feature nets keep their config.
+        if point_dim != NUM_POINT_FEATURES:
+            self.config["point_dim"] = point_dim
         self.num_categories = num_categories
-        self.lift = nn.Sequential(nn.Linear(NUM_POINT_FEATURES, dim), nn.GELU(), nn.Linear(dim, dim))
+        self.lift = nn.Sequential(nn.Linear(point_dim, dim), nn.GELU(), nn.Linear(dim, dim))
         self.blocks = nn.ModuleList(_TransformerBlock(dim, heads, ffn_mult) for _ in range(blocks))
         self.norm = nn.LayerNorm(dim)
         self.pool = _mlp([dim, global_dim, global_dim])
