@@ -18,6 +18,7 @@ import numpy as np
 from transnet_infer.errors import InputError
 
 SEGMENTS = 48  # ring resolution of axial lofts; chord error of a 5 cm radius is ~0.1 mm
+CONTAINER_RATIO = (0.5, 0.8)  # range of a container's short / long side
 
 
 @dataclass(frozen=True)
@@ -296,7 +297,8 @@ def wine_cup(rng: np.random.Generator) -> Mesh:
 def container(rng: np.random.Generator) -> Mesh:
     """Rounded rectangular container (superellipse section, walls, floor); two_fold symmetric."""
     a = rng.uniform(0.04, 0.09)
-    b = a * rng.uniform(0.5, 0.95)
+    # b / a at most 0.8: an almost square section would leave the x axis (the long side) ambiguous
+    b = a * rng.uniform(*CONTAINER_RATIO)
     H = rng.uniform(0.04, 0.12)
     p = rng.uniform(3.0, 6.0)
     flare = rng.uniform(0.0, 0.012)
