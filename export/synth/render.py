@@ -1,7 +1,11 @@
 """Mitsuba 3 (scalar_rgb) rendering of a SceneSpec, and exact ground truth by ray casting.
 
 Colour: unidirectional path tracing with dielectric BSDFs (refraction, Fresnel reflection, total
-internal reflection), an environment map and area lights. Ground truth: one ray per pixel
+internal reflection), an environment map and area or spot lights. With a ``background`` setting
+only the object regions are rendered at full quality, through the film's crop window
+(``crop_offset_x/y``, ``crop_width/height`` of ``hdrfilm``); the rest of the frame comes from a
+cheap low-resolution render, upsampled, and the two are blended across a feathered border.
+Ground truth: one ray per pixel
 centre (SPEC 1: integer (u, v) is a pixel centre), cast with ``Scene.ray_intersect`` from the
 same K that is written to metadata, so depth, normals and labels are exact, not filtered.
 
@@ -19,8 +23,8 @@ import numpy as np
 
 from export.synth import textures
 from export.synth.scene import SceneSpec, View
-from transnet_infer.camera import pixel_rays
 from transnet_infer.errors import InputError, MissingDependencyError
+from transnet_infer.pipeline.camera import pixel_rays
 
 _CV_TO_MITSUBA = np.diag([-1.0, -1.0, 1.0])  # OpenCV camera axes -> Mitsuba camera axes
 
@@ -65,8 +69,13 @@ def _pose_matrix(R: np.ndarray, t: np.ndarray, scale: np.ndarray | None = None) 
     return M
 
 
-def mitsuba_sensor(K: np.ndarray, width: int, height: int, view: View, spp: int, seed: int):
-    """A Mitsuba perspective sensor reproducing the pinhole K (fx = fy, no skew) at ``view``."""
+def mitsuba_sensor(K: np.ndarray, width: int, height: int, view: View, spp: int, seed: int,
+                   crop: tuple[int, int, int, int] | None = None):
+    """A Mitsuba perspective sensor reproducing the pinhole K (fx = fy, no skew) at ``view``.
+
+    ``crop`` = (x0, y0, x1, y1), exclusive ends: render only that window of the full film (the
+    camera, hence every pixel's ray, stays that of the whole frame).
+    """
     mi = mitsuba()
     fx, fy, cx, cy, skew = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
     if abs(fx - fy) > 1e-6 * fx or abs(skew) > 1e-9:
@@ -74,6 +83,13 @@ def mitsuba_sensor(K: np.ndarray, width: int, height: int, view: View, spp: int,
     to_world = np.eye(4)
     to_world[:3, :3] = view.R_wc @ _CV_TO_MITSUBA
     to_world[:3, 3] = view.C
+    film = {"type": "hdrfilm", "width": int(width), "height": int(height),
+            "rfilter": {"type": "gaussian"}, "pixel_format": "rgb"}
+    if crop is not None:
+        x0, y0, x1, y1 = (int(c) for c in crop)
+        if not (0 <= x0 < x1 <= width and 0 <= y0 < y1 <= height):
+            raise InputError("crop", f"window {crop} is not inside the {width} x {height} film")
+        film.update(crop_offset_x=x0, crop_offset_y=y0, crop_width=x1 - x0, crop_height=y1 - y0)
     return mi.load_dict({
         "type": "perspective",
         "fov_axis": "x",
@@ -83,8 +99,7 @@ def mitsuba_sensor(K: np.ndarray, width: int, height: int, view: View, spp: int,
         "near_clip": 0.01, "far_clip": 100.0,
         "to_world": _transform(mi, to_world),
         "sampler": {"type": "multijitter", "sample_count": int(spp), "seed": int(seed)},
-        "film": {"type": "hdrfilm", "width": int(width), "height": int(height),
-                 "rfilter": {"type": "gaussian"}, "pixel_format": "rgb"},
+        "film": film,
     })
 
 
@@ -99,15 +114,27 @@ def _rectangle(mi, centre, R, half, texture: dict) -> dict:
             "bsdf": {"type": "diffuse", "reflectance": texture}}
 
 
+def _table_bsdf(spec: SceneSpec, texture: dict) -> dict:
+    """The table's finish: matte, glossy varnish (smooth plastic) or satin (rough plastic)."""
+    if spec.table_material == "diffuse":
+        return {"type": "diffuse", "reflectance": texture}
+    bsdf = {"type": spec.table_material, "diffuse_reflectance": texture, "int_ior": 1.5}
+    if spec.table_material == "roughplastic":
+        bsdf.update(distribution="ggx", alpha=float(spec.table_roughness))
+    return bsdf
+
+
 def _room(mi, spec: SceneSpec) -> dict:
     """Table top, floor and four walls (no ceiling, so the sky lights the room)."""
     tx, ty = spec.table_half
     p_table, p_floor, p_wall = spec.texture_period
     L, zf = spec.room_half, spec.floor_z
     wall_h = spec.wall_top - zf
+    table = _rectangle(mi, (0, 0, 0), np.eye(3), (tx, ty),
+                       _bitmap_texture(mi, spec.table_texture, (2 * tx / p_table, 2 * ty / p_table)))
+    table["bsdf"] = _table_bsdf(spec, table["bsdf"]["reflectance"])
     shapes = {
-        "table": _rectangle(mi, (0, 0, 0), np.eye(3), (tx, ty),
-                            _bitmap_texture(mi, spec.table_texture, (2 * tx / p_table, 2 * ty / p_table))),
+        "table": table,
         "floor": _rectangle(mi, (0, 0, zf), np.eye(3), (L, L),
                             _bitmap_texture(mi, spec.floor_texture, (2 * L / p_floor,) * 2)),
     }
@@ -165,9 +192,18 @@ def load_scene(spec: SceneSpec, mesh_paths: dict[int, Path], max_depth: int = 12
                       "to_world": _transform(mi, _pose_matrix(p.R, p.t)), "bsdf": _glass_bsdf(p.glass)}
         labels[key] = p.object_id
     env = {"type": "envmap", "bitmap": mi.Bitmap(spec.envmap), "scale": spec.env_scale,
-           "to_world": mi.ScalarTransform4f().rotate([1, 0, 0], 90)}
+           "to_world": mi.ScalarTransform4f().rotate([0, 0, 1], spec.env_azimuth).rotate([1, 0, 0], 90)}
     lights = {}
     for k, li in enumerate(spec.lights):
+        if li.kind == "spot":
+            # a point emitter, not a shape: nothing for labels or ground-truth rays to hit
+            lights[f"light_{k}"] = {
+                "type": "spot", "intensity": {"type": "rgb", "value": list(li.radiance)},
+                "cutoff_angle": float(li.cutoff), "beam_width": float(0.75 * li.cutoff),
+                # spots stand >= 0.3 m off the z axis (scene.py), so world z is never the view axis
+                "to_world": mi.ScalarTransform4f().look_at(origin=li.centre.tolist(), target=list(li.target),
+                                                           up=[0, 0, 1])}
+            continue
         flip = np.diag([1.0, -1.0, -1.0])  # face down
         lights[f"light_{k}"] = {
             "type": "rectangle",
@@ -182,12 +218,113 @@ def load_scene(spec: SceneSpec, mesh_paths: dict[int, Path], max_depth: int = 12
     return SceneHandles(full, opaque_scene, labels, frozenset(p.object_id for p in spec.objects))
 
 
-def render_colour(handles: SceneHandles, K: np.ndarray, width: int, height: int, view: View, spp: int,
-                  seed: int, exposure: float = 1.0) -> np.ndarray:
-    """Path-traced RGB (H, W, 3) uint8 sRGB, auto-exposed, isolated fireflies suppressed."""
+def render_hdr(handles: SceneHandles, K: np.ndarray, width: int, height: int, view: View, spp: int,
+               seed: int, crop: tuple[int, int, int, int] | None = None) -> np.ndarray:
+    """Linear path-traced RGB (h, w, 3) float32 of the frame, or of its ``crop`` window only."""
     mi = mitsuba()
-    sensor = mitsuba_sensor(K, width, height, view, spp, seed)
-    img = np.array(mi.render(handles.full, sensor=sensor, spp=int(spp), seed=int(seed)), dtype=np.float32)
+    sensor = mitsuba_sensor(K, width, height, view, spp, seed, crop)
+    return np.array(mi.render(handles.full, sensor=sensor, spp=int(spp), seed=int(seed)), dtype=np.float32)
+
+
+def object_regions(label: np.ndarray, ids: frozenset[int], scale: float = 1.5, pad: int = 12
+                   ) -> list[tuple[int, int, int, int]]:
+    """Windows (x0, y0, x1, y1), exclusive ends, that hold the network patches of every object of
+    ``ids`` visible in ``label``.
+
+    Stage 1's patch is a square of crop_scale (1.2) times the mask box's longer side L about the
+    box centre; training jitter widens it to about 1.32 L and moves it by up to 0.06 L. Each
+    object's window is the square of side ``scale`` L about that centre plus ``pad`` px on each
+    side (the feathered seam). Two windows are merged into their bounding box when that box is no
+    larger than the two windows together (one render then costs no more than two).
+    """
+    H, W = label.shape
+    boxes = []
+    for oid in sorted(ids):
+        vs, us = np.nonzero(label == oid)
+        if len(us) == 0:
+            continue
+        half = scale / 2 * max(us.max() - us.min() + 1, vs.max() - vs.min() + 1) + pad
+        cu, cv = (us.min() + us.max() + 1) / 2, (vs.min() + vs.max() + 1) / 2
+        boxes.append((max(0, int(np.floor(cu - half))), max(0, int(np.floor(cv - half))),
+                      min(W, int(np.ceil(cu + half))), min(H, int(np.ceil(cv + half)))))
+
+    def area(b):
+        return max(0, b[2] - b[0]) * max(0, b[3] - b[1])
+
+    merged = True
+    while merged:
+        merged = False
+        for i in range(len(boxes)):
+            for j in range(i + 1, len(boxes)):
+                a, b = boxes[i], boxes[j]
+                union = (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
+                if area(union) <= area(a) + area(b):
+                    boxes[i] = union
+                    del boxes[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return boxes
+
+
+def feather_weight(crop: tuple[int, int, int, int], width: int, height: int, pad: int) -> np.ndarray:
+    """(h, w) blend weight of a window: 0 at its edges rising linearly to 1 at ``pad`` px inside,
+    except along the frame's own edges, where there is nothing to blend with."""
+    x0, y0, x1, y1 = crop
+
+    def ramp(n: int, lo_open: bool, hi_open: bool) -> np.ndarray:
+        i = np.arange(n, dtype=np.float32) + 0.5
+        w = np.ones(n, np.float32)
+        if lo_open:
+            w = np.minimum(w, i / pad)
+        if hi_open:
+            w = np.minimum(w, (n - i) / pad)
+        return w
+
+    return np.outer(ramp(y1 - y0, y0 > 0, y1 < height), ramp(x1 - x0, x0 > 0, x1 < width))
+
+
+def render_colour(handles: SceneHandles, K: np.ndarray, width: int, height: int, view: View, spp: int,
+                  seed: int, exposure: float = 1.0, label: np.ndarray | None = None,
+                  background: tuple[int, int] | None = None, pad: int = 12) -> np.ndarray:
+    """Path-traced RGB (H, W, 3) uint8 sRGB, auto-exposed, isolated fireflies suppressed.
+
+    Without ``background``: one full-frame render at ``spp``. With ``background`` = (scale, spp_bg)
+    and the frame's ground-truth ``label``: the frame at width / scale x height / scale and spp_bg
+    (its K rescaled about the image corner, so pixel centres line up after a bilinear upsample),
+    then each object window of :func:`object_regions` at full resolution and ``spp``, blended in.
+    When the windows cover most of the frame one full render is cheaper and is used instead.
+    """
+    if background is None or label is None:
+        return tonemap(render_hdr(handles, K, width, height, view, spp, seed), exposure)
+    import cv2
+
+    scale, spp_bg = background
+    regions = object_regions(label, handles.glass_ids, pad=pad)
+    covered = np.zeros((height, width), bool)
+    for x0, y0, x1, y1 in regions:
+        covered[y0:y1, x0:x1] = True
+    if covered.mean() > 0.75:
+        return tonemap(render_hdr(handles, K, width, height, view, spp, seed), exposure)
+    w_lo, h_lo = width // scale, height // scale
+    K_lo = np.diag([1 / scale, 1 / scale, 1.0]) @ K
+    K_lo[:2, 2] = (K[:2, 2] + 0.5) / scale - 0.5
+    low = render_hdr(handles, K_lo, w_lo, h_lo, view, spp_bg, seed)
+    img = cv2.resize(low, (width, height), interpolation=cv2.INTER_LINEAR)
+    # windows may overlap: full-quality estimates are averaged by weight, and the background
+    # only fills the weight that the windows leave below 1 (their feathered borders)
+    acc = np.zeros_like(img)
+    wsum = np.zeros((height, width, 1), np.float32)
+    for k, crop in enumerate(regions):
+        x0, y0, x1, y1 = crop
+        # each window gets its own sample stream, so no two windows repeat one noise pattern
+        patch = render_hdr(handles, K, width, height, view, spp, seed + 7919 * (k + 1), crop)
+        w = feather_weight(crop, width, height, pad)[..., None]
+        acc[y0:y1, x0:x1] += w * patch
+        wsum[y0:y1, x0:x1] += w
+    rest = np.clip(1 - wsum, 0, 1)
+    img = (acc + rest * img) / np.maximum(wsum + rest, 1e-6)
     return tonemap(img, exposure)
 
 

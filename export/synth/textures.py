@@ -1,4 +1,5 @@
-"""Procedural textures (no photos available): wood, checker, stripes, noise, tiles, marble, dots.
+"""Procedural textures (no photos available): wood, checker, stripes, noise, tiles, marble, dots,
+and plaid, cells, rings (the families the ``novel`` profile holds out from training).
 
 Textures are sRGB float images in [0, 1], (size, size, 3); the renderer converts them to linear.
 Each one is a pure function of its generator, so a scene's textures follow from its seed.
@@ -98,19 +99,63 @@ def dots(rng: np.random.Generator, size: int) -> np.ndarray:
     return _blend((d < rng.uniform(0.15, 0.4)).astype(np.float32), c[0], c[1])
 
 
+def plaid(rng: np.random.Generator, size: int) -> np.ndarray:
+    """Two crossing sets of semi-transparent bands (tartan-like)."""
+    x, y = _coords(size, rng)
+    c = palette(rng, 3)
+    bx = (np.sin(2 * np.pi * x * rng.uniform(4, 16)) > rng.uniform(-0.3, 0.5)).astype(np.float32)
+    by = (np.sin(2 * np.pi * y * rng.uniform(4, 16)) > rng.uniform(-0.3, 0.5)).astype(np.float32)
+    return _blend(0.5 * by, _blend(0.6 * bx, c[0], c[1]), c[2])
+
+
+def cells(rng: np.random.Generator, size: int) -> np.ndarray:
+    """Voronoi cells of random colours with dark borders (pebbles, crackle)."""
+    n = int(rng.integers(12, 60))
+    seeds = rng.random((n, 2)).astype(np.float32)
+    y, x = np.mgrid[:size, :size].astype(np.float32) / size
+    first = np.full((size, size), np.inf, np.float32)
+    second = first.copy()
+    nearest = np.zeros((size, size), np.int64)
+    for k, (sx, sy) in enumerate(seeds):
+        # toroidal distances keep the texture seamless when it repeats over the table
+        dx, dy = np.abs(x - sx), np.abs(y - sy)
+        d = np.hypot(np.minimum(dx, 1 - dx), np.minimum(dy, 1 - dy))
+        closer = d < first
+        second = np.where(closer, first, np.minimum(second, d))
+        nearest = np.where(closer, k, nearest)
+        first = np.where(closer, d, first)
+    colours = palette(rng, n, saturation=0.5)
+    img = colours[nearest]
+    edge = np.clip((second - first) * size / rng.uniform(2, 6), 0, 1)
+    return img * (0.35 + 0.65 * edge[..., None])
+
+
+def rings(rng: np.random.Generator, size: int) -> np.ndarray:
+    """Concentric rings around a random centre (place mats, turned wood)."""
+    y, x = np.mgrid[:size, :size].astype(np.float32) / size
+    cx, cy = rng.random(2)
+    r = np.hypot(x - cx, y - cy)
+    t = np.sin(2 * np.pi * r * rng.uniform(6, 30) + 2 * fractal_noise(rng, size, octaves=3)) * 0.5 + 0.5
+    c = palette(rng, 2)
+    return _blend(t, c[0], c[1])
+
+
 _MAKERS: dict[str, Callable[[np.random.Generator, int], np.ndarray]] = {
     "wood": wood, "checker": checker, "stripes": stripes, "noise": noise,
-    "tiles": tiles, "marble": marble, "dots": dots,
+    "tiles": tiles, "marble": marble, "dots": dots, "plaid": plaid, "cells": cells, "rings": rings,
 }
 FAMILIES = tuple(_MAKERS)
+TRAIN_FAMILIES = FAMILIES[:7]  # the original seven; plaid, cells and rings are the held-out ones
 
 
-def make_texture(rng: np.random.Generator, size: int = 512, family: str | None = None) -> np.ndarray:
-    """A random texture of a random (or the given) family: sRGB float32 (size, size, 3) in [0, 1].
+def make_texture(rng: np.random.Generator, size: int = 512, family: str | None = None,
+                 families: tuple[str, ...] = TRAIN_FAMILIES) -> np.ndarray:
+    """A random texture of the given family or of one drawn from ``families`` (default: the
+    seven training families): sRGB float32 (size, size, 3) in [0, 1].
 
     A faint fractal shading is multiplied in so that no texture is perfectly flat.
     """
-    family = family or FAMILIES[int(rng.integers(len(FAMILIES)))]
+    family = family or families[int(rng.integers(len(families)))]
     img = _MAKERS[family](rng, size)
     shade = 0.85 + 0.15 * fractal_noise(rng, size, octaves=4, base=2)
     return np.clip(img * shade[..., None], 0.0, 1.0).astype(np.float32)
