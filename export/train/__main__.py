@@ -16,7 +16,7 @@ from dataclasses import fields
 
 from export.train.loop import PRECISIONS, Budget
 from export.train.recipe import DEFAULT_RUN_DIR, STEPS, RecipeConfig, open_run, run_step
-from export.train.stage2 import FEATURE_SETS, STAGE2_INPUTS
+from export.train.stage2 import FEATURE_SETS, INPUT_NORMS, STAGE2_INPUTS
 from transnet_infer.errors import TransNetError
 
 EXIT_STOPPED = 75  # EX_TEMPFAIL: try again later
@@ -33,6 +33,7 @@ _HELP = {
     "stage2_net": 'PointformerNet arguments as JSON, e.g. \'{"dim": 64}\'',
     "stage2_init": "stage2.pt of an earlier run to fine-tune from (default: fresh weights)",
     "stage2_inputs": "what stage 2 trains on: stage 1's depth and normals, or the ground truth (the paper's Table 6)",
+    "stage2_input_norm": "point features as the graph gets them (none) or normalised per instance in the graph",
     "precision": "forward passes of every training: fp32, or bf16 autocast with fp32 master weights",
 }
 
@@ -59,6 +60,8 @@ def _parser() -> argparse.ArgumentParser:
             p.add_argument(flag, choices=tuple(FEATURE_SETS), default=None, help=help_text)
         elif f.name == "stage2_inputs":
             p.add_argument(flag, choices=STAGE2_INPUTS, default=None, help=help_text)
+        elif f.name == "stage2_input_norm":
+            p.add_argument(flag, choices=INPUT_NORMS, default=None, help=help_text)
         elif f.name == "precision":
             p.add_argument(flag, choices=PRECISIONS, default=None, help=help_text)
         elif f.name == "augment":

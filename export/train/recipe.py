@@ -110,6 +110,7 @@ class RecipeConfig:
     num_points: int = 512
     features: str = "full"
     stage2_inputs: str = "estimated"
+    stage2_input_norm: str = "none"
     # nets (None: the nets' default widths)
     depth_width: int | None = None
     normals_width: int | None = None
@@ -315,7 +316,8 @@ def step_stage1(run: Run, budget: Budget, stop: StopFlag, max_steps: int | None 
 def _stage2_settings(c: RecipeConfig) -> s2.Stage2Settings:
     return s2.Stage2Settings(epochs=c.stage2_epochs, batch_size=c.stage2_batch, lr=c.stage2_lr,
                              num_points=c.num_points, features=c.features, net=c.stage2_net, seed=c.seed,
-                             checkpoint_every=c.checkpoint_every, init=c.stage2_init, precision=c.precision)
+                             checkpoint_every=c.checkpoint_every, init=c.stage2_init, precision=c.precision,
+                             input_norm=c.stage2_input_norm)
 
 
 def step_stage2(run: Run, budget: Budget, stop: StopFlag, max_steps: int | None = None) -> bool:
@@ -352,7 +354,8 @@ def step_export(run: Run, budget: Budget, stop: StopFlag) -> bool:
     stage2, train2 = load_checkpoint(run.variant("stage2") / s2.CHECKPOINT_FILE, "stage2")
     norm = NormConstants()
     manifest = export_models(
-        run.variant("models"), stage1, s2.masked_for_export(stage2, train2["active_features"]),
+        run.variant("models"), stage1,
+        s2.masked_for_export(stage2, train2["active_features"], train2.get("input_norm", "none")),
         patch_size=c.patch_size, num_points=c.num_points, mean_sizes=train2["mean_sizes"],
         # Data provenance is read afresh from the data root: checkpoints of older runs may lack it.
         provenance={"trained": True, "data_seed": _data_seed(run), "data": _data_description(run),

@@ -32,6 +32,7 @@ from torch import nn
 
 from export.losses import Stage2Prediction, Stage2Target, stage2_loss
 from export.nets import PointformerNet
+from export.nets.point_inputs import NORMALIZED_DIM, InstanceNormalizedInputs
 from export.to_onnx import load_checkpoint, save_checkpoint
 from export.train.data import InstanceWindow, NormConstants, PatchDataset
 from export.train.loop import (
@@ -72,18 +73,35 @@ def feature_mask(active: Sequence[str]) -> np.ndarray:
     return np.array([f in active for f in POINT_FEATURES], np.float32)
 
 
-class MaskedStage2(nn.Module):
-    """``PointformerNet`` whose inactive point features are zeroed: (points, xyz, category) ->
-    the six stage-2 outputs. Exported as is, so the graph applies the same mask."""
+# How the point features reach the transformer: as the graph receives them, or normalised per
+# instance in the graph (export.nets.point_inputs).
+INPUT_NORMS = ("none", "instance")
 
-    def __init__(self, net: PointformerNet, active: Sequence[str]):
+
+class MaskedStage2(nn.Module):
+    """``PointformerNet`` whose inactive point features are zeroed, and with ``input_norm``
+    "instance" normalised per instance: (points, xyz, category) -> the six stage-2 outputs.
+    Exported as is, so the graph applies the same mask and normalisation."""
+
+    def __init__(self, net: PointformerNet, active: Sequence[str], input_norm: str = "none"):
         super().__init__()
+        if input_norm not in INPUT_NORMS:
+            raise InputError("input_norm", f"must be one of {INPUT_NORMS}, got {input_norm!r}")
+        expected = NORMALIZED_DIM if input_norm == "instance" else len(POINT_FEATURES)
+        if net.config.get("point_dim", len(POINT_FEATURES)) != expected:
+            raise InputError("input_norm", f"{input_norm!r} feeds the net {expected} features per point, the net "
+                                           f"takes {net.config.get('point_dim', len(POINT_FEATURES))}")
         self.net = net
         self.active = tuple(f for f in POINT_FEATURES if f in active)
+        self.input_norm = input_norm
+        self.normalize = InstanceNormalizedInputs() if input_norm == "instance" else None
         self.register_buffer("feature_mask", torch.from_numpy(feature_mask(active)))
 
     def forward(self, points: torch.Tensor, xyz: torch.Tensor, category: torch.Tensor):
-        return self.net(points * self.feature_mask, xyz, category)
+        points = points * self.feature_mask
+        if self.normalize is not None:
+            points = self.normalize(points, xyz)
+        return self.net(points, xyz, category)
 
 
 # ---------------------------------------------------------------- targets
@@ -306,10 +324,13 @@ class Stage2Settings:
     checkpoint_every: int = 100
     init: str | None = None
     precision: str = "fp32"
+    input_norm: str = "none"
 
     def __post_init__(self):
         if self.features not in FEATURE_SETS:
             raise InputError("features", f"must be one of {sorted(FEATURE_SETS)}, got {self.features!r}")
+        if self.input_norm not in INPUT_NORMS:
+            raise InputError("input_norm", f"must be one of {INPUT_NORMS}, got {self.input_norm!r}")
         if not 0 <= self.warmup < 1:
             raise InputError("warmup", f"must be a fraction in [0, 1), got {self.warmup}")
 
@@ -322,7 +343,10 @@ class Stage2Settings:
 def build_model(settings: Stage2Settings) -> MaskedStage2:
     """A fresh model, or one holding the weights of ``settings.init``."""
     torch.manual_seed(settings.seed)
-    model = MaskedStage2(PointformerNet(**dict(settings.net or {})), FEATURE_SETS[settings.features])
+    net_args = dict(settings.net or {})
+    if settings.input_norm == "instance":
+        net_args["point_dim"] = NORMALIZED_DIM
+    model = MaskedStage2(PointformerNet(**net_args), FEATURE_SETS[settings.features], settings.input_norm)
     if settings.init is not None:
         start, provenance = load_checkpoint(settings.init, "stage2")
         if start.config != model.net.config:
@@ -331,6 +355,10 @@ def build_model(settings: Stage2Settings) -> MaskedStage2:
         if tuple(provenance.get("active_features", ())) != tuple(model.active):
             raise InputError("init", f"{settings.init} was trained on features {provenance.get('active_features')}, "
                                      f"this training uses {list(model.active)}")
+        trained_norm = provenance.get("input_norm", "none")
+        if trained_norm != settings.input_norm:
+            raise InputError("init", f"{settings.init} was trained with input_norm {trained_norm!r}, this training "
+                                     f"uses {settings.input_norm!r}")
         model.net.load_state_dict(start.state_dict())
     return model
 
@@ -367,7 +395,8 @@ def train_stage2(
         path = out_dir / CHECKPOINT_FILE
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         save_checkpoint(tmp, model.net, "stage2", {
-            **provenance, "active_features": list(model.active), "mean_sizes": dataset.mean_sizes,
+            **provenance, "active_features": list(model.active), "input_norm": model.input_norm,
+            "mean_sizes": dataset.mean_sizes,
             "num_points": settings.num_points, "settings": settings.to_dict(),
         })
         os.replace(tmp, path)
@@ -375,9 +404,10 @@ def train_stage2(
     return outcome
 
 
-def masked_for_export(net: PointformerNet, active: Sequence[str]) -> nn.Module:
-    """The module to export: the net itself when every feature is active, else ``MaskedStage2``."""
-    if tuple(active) == POINT_FEATURES:
+def masked_for_export(net: PointformerNet, active: Sequence[str], input_norm: str = "none") -> nn.Module:
+    """The module to export: the net itself when every feature is active and the inputs are not
+    normalised, else ``MaskedStage2``."""
+    if tuple(active) == POINT_FEATURES and input_norm == "none":
         return net
-    return MaskedStage2(net, active).eval()
+    return MaskedStage2(net, active, input_norm).eval()
 
