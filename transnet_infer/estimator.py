@@ -10,9 +10,10 @@ from typing import Any
 import cv2
 import numpy as np
 
+from . import inputs
 from .errors import InputError, ModelError
 from .models import Category, Manifest, ModelSet
-from .pipeline import camera, crop, normalize, points, rotation
+from .pipeline import crop, normalize, points, rotation
 from .results import FrameEstimate, InstanceEstimate, InstancePatches, SkippedInstance
 
 # A predicted extent below this is clamped: a box must have a volume, and no object of the six
@@ -61,8 +62,7 @@ class Estimator:
         instance's key, so equal inputs give equal answers in any order and from any thread.
     chunk_size : int
         At most this many instances go through a graph in one call; bounds memory for frames
-        with many instances. onnxruntime's CPU arena grows with it: about 110 MB at 1, 250 MB
-        at 4, 840 MB at 16 for the bundled graphs (docs/RELIABILITY.md).
+        with many instances. onnxruntime's CPU arena grows with it (docs/RELIABILITY.md).
     precision : {"fp32", "bf16", "int8"}
         "bf16" (``backend="openvino"`` only) computes both graphs' float operators in bf16 on the
         CPU's AMX or AVX-512 BF16 units. "int8" runs stage 1 through the folder's statically
@@ -77,7 +77,7 @@ class Estimator:
     Thread safety: one Estimator may be shared by any number of threads, without a lock.
     ``estimate`` keeps no state between calls and onnxruntime sessions are safe for concurrent
     ``run`` calls; concurrent calls give bit-for-bit the answers of sequential ones
-    (tests/test_concurrency.py: 8 threads, 50 calls each).
+    (tests/sdk/test_concurrency.py).
     """
 
     def __init__(
@@ -91,13 +91,9 @@ class Estimator:
         precision: str = "fp32",
         backend: str = "onnxruntime",
     ):
-        for name, value, allow_none in (("num_points", num_points, True), ("chunk_size", chunk_size, False)):
-            if (value is None and not allow_none) or (
-                value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1)
-            ):
-                raise InputError(name, f"must be a positive integer, got {value!r}")
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise InputError("seed", f"must be a non-negative integer, got {seed!r}")
+        num_points = inputs.check_int(num_points, "num_points", allow_none=True)
+        seed = inputs.check_int(seed, "seed", minimum=0)
+        chunk_size = inputs.check_int(chunk_size, "chunk_size")
         self._models = ModelSet(models, providers=providers, threads=threads, precision=precision, backend=backend)
         if self.manifest.point_features != points.POINT_FEATURES:
             raise ModelError(
@@ -105,9 +101,9 @@ class Estimator:
                 f"point_features {list(self.manifest.point_features)} differ from the features this runtime builds "
                 f"{list(points.POINT_FEATURES)}",
             )
-        self.num_points = int(num_points) if num_points is not None else self.manifest.num_points
-        self.seed = int(seed)
-        self.chunk_size = int(chunk_size)
+        self.num_points = num_points if num_points is not None else self.manifest.num_points
+        self.seed = seed
+        self.chunk_size = chunk_size
 
     @property
     def manifest(self) -> Manifest:
@@ -168,7 +164,8 @@ class Estimator:
             (e.g. uint16 PNG values): ``depth_unit`` metres per raw unit is required. 0, NaN,
             inf and negative values are invalid.
         K : (3, 3) array
-            Camera intrinsics.
+            Camera intrinsics (docs/SPEC.md §1.2); a principal point more than one image size
+            outside the image is refused.
         masks : array
             Either a label image (H, W) of integer instance ids, with ``categories`` a mapping
             ``{id: category}``; label values not in the mapping are ignored. Or a stack
@@ -200,16 +197,12 @@ class Estimator:
             Any argument that is unusable; the message names it.
         """
         t_start = time.perf_counter()
-        rgb = _check_rgb(rgb)
+        rgb = inputs.check_rgb(rgb)
         shape = rgb.shape[:2]
-        depth_m = _check_depth(depth, shape, depth_unit)
-        K = camera.check_intrinsics(K)
-        given_depth = None
-        if completed_depth is not None:
-            if isinstance(completed_depth, np.ndarray) and not np.issubdtype(completed_depth.dtype, np.floating):
-                raise InputError("completed_depth", f"must be float metres, got dtype {completed_depth.dtype}")
-            given_depth = _check_depth(completed_depth, shape, None, "completed_depth")
-        given_normals = None if normals is None else _check_normals(normals, shape)
+        depth_m = inputs.check_depth(depth, shape, depth_unit)
+        K = inputs.check_intrinsics(K, image_shape=shape)
+        given_depth = None if completed_depth is None else inputs.check_completed_depth(completed_depth, shape)
+        given_normals = None if normals is None else inputs.check_normals(normals, shape)
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
         cropped = _cropper(self.manifest, rgb, depth_m, given_depth, given_normals)
@@ -252,9 +245,9 @@ class Estimator:
         InputError
             Any argument that is unusable; the message names it.
         """
-        rgb = _check_rgb(rgb)
+        rgb = inputs.check_rgb(rgb)
         shape = rgb.shape[:2]
-        depth_m = _check_depth(depth, shape, depth_unit)
+        depth_m = inputs.check_depth(depth, shape, depth_unit)
         requests, skipped = self._requests(masks, categories, None, shape, _cropper(self.manifest, rgb, depth_m))
         if not requests:
             return (), tuple(skipped)
@@ -287,12 +280,9 @@ class Estimator:
         # The frame's median depth stands in for patches without a valid depth. Only computed when one
         # needs it: on an 8K frame it costs about a gigabyte of temporaries.
         if not normalize.valid_depth(depth_p, dn.range_min, dn.range_max).reshape(len(requests), -1).any(axis=1).all():
-            frame_valid = depth_m[normalize.valid_depth(depth_m, dn.range_min, dn.range_max)]
-            if not frame_valid.size:
-                raise InputError(
-                    "depth", f"has no pixel inside the models' depth range [{dn.range_min}, {dn.range_max}] m"
-                )
-            fallback = float(np.median(frame_valid))
+            fallback = normalize.median_valid_depth(depth_m, dn.range_min, dn.range_max)
+            if fallback is None:
+                raise InputError("depth", _out_of_range(depth_m, dn.range_min, dn.range_max))
         d_norm, lo, hi = normalize.normalize_depth(
             depth_p, dn.range_min, dn.range_max, dn.margin, dn.min_span, fallback=fallback
         )
@@ -363,69 +353,21 @@ class Estimator:
         return estimates, skipped
 
     def _category(self, key: Any, argument: str) -> Category:
-        if isinstance(key, (bool, np.bool_)) or not isinstance(key, (str, int, np.integer)):
-            raise InputError(argument, f"must be a category name or id, got {key!r}")
         try:
-            return self.manifest.category(int(key) if isinstance(key, np.integer) else key)
+            return self.manifest.category(inputs.check_category_key(key, argument))
         except KeyError:
             known = ", ".join(f"{c.id}={c.name}" for c in self.manifest.categories)
             raise InputError(argument, f"unknown category {key!r} (known: {known})") from None
 
     def _requests(self, masks, categories, scores, shape, cropped) -> tuple[list[_Request], list[SkippedInstance]]:
         """Validate masks, categories and scores; ``cropped(key, mask, category, score)`` makes each request."""
-        if not isinstance(masks, np.ndarray):
-            try:
-                masks = np.asarray(masks)
-            except (ValueError, TypeError) as e:
-                raise InputError("masks", f"cannot be read as an array ({e})") from None
-        if masks.ndim == 2 and masks.dtype == bool:
-            masks = masks[None]
-        if masks.ndim == 2:
-            return self._from_label(masks, categories, scores, shape, cropped)
-        if masks.ndim == 3:
-            return self._from_stack(masks, categories, scores, shape, cropped)
-        raise InputError("masks", f"must be a label image (H, W) or a mask stack (n, H, W), got shape {masks.shape}")
-
-    def _from_label(self, label, categories, scores, shape, cropped):
-        if label.shape != shape:
-            raise InputError("masks", f"label image has shape {label.shape}, the image is {shape}")
-        if not np.issubdtype(label.dtype, np.integer):
-            raise InputError("masks", f"label image must hold integer ids, got dtype {label.dtype}")
-        if not isinstance(categories, Mapping):
-            raise InputError("categories", "with a label image, categories must map instance id -> category")
-        if scores is not None and not isinstance(scores, Mapping):
-            raise InputError("scores", "with a label image, scores must map instance id -> score")
         requests, skipped = [], []
-        for key, cat in categories.items():
-            if isinstance(key, (bool, np.bool_)) or not isinstance(key, (int, np.integer)) or key <= 0:
-                raise InputError("categories", f"instance ids must be positive integers, got {key!r}")
-            category = self._category(cat, f"categories[{key}]")
-            mask = label == key
-            if not mask.any():
-                skipped.append(SkippedInstance(int(key), category.name, "empty mask: the id is not in the label image"))
-                continue
-            requests.append(cropped(int(key), mask, category, _score(scores, key, f"scores[{key}]")))
-        return requests, skipped
-
-    def _from_stack(self, stack, categories, scores, shape, cropped):
-        if stack.shape[1:] != shape:
-            raise InputError("masks", f"mask stack has shape {stack.shape}, the image is {shape}")
-        if stack.dtype != bool and not np.issubdtype(stack.dtype, np.integer):
-            raise InputError("masks", f"masks must be boolean (or 0/1 integers), got dtype {stack.dtype}")
-        if isinstance(categories, (Mapping, str)) or not isinstance(categories, Sequence | np.ndarray):
-            raise InputError("categories", "with a mask stack, categories must be a sequence, one per mask")
-        if len(categories) != stack.shape[0]:
-            raise InputError("categories", f"has {len(categories)} entries for {stack.shape[0]} masks")
-        if scores is not None and (isinstance(scores, Mapping) or len(scores) != stack.shape[0]):
-            raise InputError("scores", f"must be a sequence of {stack.shape[0]} scores")
-        requests, skipped = [], []
-        for i, cat in enumerate(categories):
-            category = self._category(cat, f"categories[{i}]")
-            mask = stack[i].astype(bool)
-            if not mask.any():
-                skipped.append(SkippedInstance(i, category.name, "empty mask"))
-                continue
-            requests.append(cropped(i, mask, category, _score(scores, i, f"scores[{i}]")))
+        for asked in inputs.check_masks(masks, categories, scores, shape):
+            category = self._category(asked.category, f"categories[{asked.key}]")
+            if asked.mask is None:
+                skipped.append(SkippedInstance(asked.key, category.name, asked.empty))
+            else:
+                requests.append(cropped(asked.key, asked.mask, category, asked.score))
         return requests, skipped
 
 
@@ -444,75 +386,16 @@ def _cropper(m: Manifest, rgb: np.ndarray, depth_m: np.ndarray, given_depth: np.
     return cropped
 
 
-def _score(scores, key, argument: str) -> float:
-    if scores is None:
-        return 1.0
-    try:
-        s = scores[key]
-    except (KeyError, IndexError):
-        raise InputError(argument, "is missing") from None
-    if (
-        isinstance(s, (bool, np.bool_))
-        or not isinstance(s, (int, float, np.integer, np.floating))
-        or not np.isfinite(s)
-    ):
-        raise InputError(argument, f"must be a finite number, got {s!r}")
-    return float(s)
-
-
-def _check_rgb(rgb: Any) -> np.ndarray:
-    if not isinstance(rgb, np.ndarray):
-        raise InputError("rgb", f"must be a numpy array, got {type(rgb).__name__}")
-    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[0] < 1 or rgb.shape[1] < 1:
-        raise InputError("rgb", f"must have shape (H, W, 3), got {rgb.shape}")
-    if rgb.dtype != np.uint8:
-        raise InputError("rgb", f"must be uint8 (0..255, R, G, B order), got dtype {rgb.dtype}")
-    return np.ascontiguousarray(rgb)
-
-
-def _check_depth(depth: Any, shape: tuple[int, int], depth_unit: float | None, name: str = "depth") -> np.ndarray:
-    """Depth in metres, float32, 0 wherever the input is invalid; errors name the argument ``name``."""
-    if not isinstance(depth, np.ndarray):
-        raise InputError(name, f"must be a numpy array, got {type(depth).__name__}")
-    if depth.shape != shape:
-        raise InputError(name, f"has shape {depth.shape}, the colour image is {shape}")
-    if depth_unit is not None and (
-        isinstance(depth_unit, bool)
-        or not isinstance(depth_unit, (int, float, np.number))
-        or not np.isfinite(depth_unit)
-        or depth_unit <= 0
-    ):
-        raise InputError("depth_unit", f"must be a positive number of metres per unit, got {depth_unit!r}")
-    if np.issubdtype(depth.dtype, np.integer) and depth.dtype != np.bool_ and depth_unit is None:
-        raise InputError(
-            "depth_unit", f"is required for integer depth (dtype {depth.dtype}); e.g. 0.001 for millimetres"
-        )
-    if not (np.issubdtype(depth.dtype, np.floating) or np.issubdtype(depth.dtype, np.integer)) or (
-        depth.dtype == np.bool_
-    ):
-        raise InputError(name, f"must be a float (metres) or integer (raw units) array, got dtype {depth.dtype}")
-    # In place on one float64 copy: an 8K frame's depth is 265 MB in float64, so temporaries count.
-    d = depth.astype(np.float64)
-    if depth_unit is not None:
-        d *= float(depth_unit)
-    with np.errstate(invalid="ignore", over="ignore"):
-        d[~(np.isfinite(d) & (d > 0))] = 0.0
-        metres = d.astype(np.float32)
-    # A depth beyond float32 becomes inf: invalid like any other.
-    metres[~np.isfinite(metres)] = 0.0
-    if not metres.any():
-        raise InputError(name, "has no valid pixel (all zero, NaN, inf or negative)")
-    return metres
-
-
-def _check_normals(normals: Any, shape: tuple[int, int]) -> np.ndarray:
-    """Normals (H, W, 3) float32; non-finite vectors become 0 (sampled nowhere)."""
-    if not isinstance(normals, np.ndarray):
-        raise InputError("normals", f"must be a numpy array, got {type(normals).__name__}")
-    if normals.shape != (*shape, 3):
-        raise InputError("normals", f"has shape {normals.shape}, expected {(*shape, 3)} for the colour image")
-    if not np.issubdtype(normals.dtype, np.floating):
-        raise InputError("normals", f"must be a float array of unit vectors, got dtype {normals.dtype}")
-    n = normals.astype(np.float32)
-    n[~np.isfinite(n).all(axis=-1)] = 0.0
-    return n
+def _out_of_range(depth_m: np.ndarray, range_min: float, range_max: float) -> str:
+    """Why no pixel of a frame is inside the models' depth range, with the depths that were found."""
+    found = depth_m[depth_m > 0]
+    lo, hi = float(found.min()), float(found.max())
+    if lo > range_max:
+        cause = ("all farther than the models see: likely the depth unit, e.g. millimetre values read with "
+                 "depth_unit 1.0 instead of 0.001")
+    elif hi < range_min:
+        cause = "all nearer than the models see: likely the depth unit, e.g. a depth_unit 1000 times too small"
+    else:
+        cause = "none within it: check the depth unit (metres per raw unit) and the scene's distance"
+    return (f"has no pixel inside the models' depth range [{range_min}, {range_max}] m: the valid depths "
+            f"found span [{lo:g}, {hi:g}] m; {cause}")

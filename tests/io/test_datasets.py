@@ -18,6 +18,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from transnet_infer.errors import DatasetError, InputError, MissingDependencyError
+from transnet_infer.inputs import K_BOTTOM_ROW_TOLERANCE, check_intrinsics
 from transnet_infer.io import (
     ClearPoseDataset,
     FrameRef,
@@ -361,6 +362,27 @@ def test_bad_metadata_names_file_and_field(dataset_root, change, field, message)
         _load_first(root)
     assert info.value.path == str((root / "set2" / "scene2" / "metadata.mat").resolve())
     assert info.value.field == field
+
+
+@pytest.mark.parametrize("offset", [K_BOTTOM_ROW_TOLERANCE / 2, 10 * K_BOTTOM_ROW_TOLERANCE])
+def test_k_bottom_row_follows_the_estimators_rule(dataset_root, offset):
+    root, _ = dataset_root
+
+    def nudge(fields):
+        fields["intrinsic_matrix"] = fields["intrinsic_matrix"].astype(np.float64)
+        fields["intrinsic_matrix"][2, 2] += offset
+
+    _rewrite_frame(root, nudge)
+    ds = ClearPoseDataset(root)
+    ref = next(r for r in ds.refs() if r.key.endswith("set2/scene2/000002"))
+    if offset <= K_BOTTOM_ROW_TOLERANCE:
+        np.testing.assert_array_equal(ds.load(ref).K[2], [0.0, 0.0, 1.0])
+        return
+    with pytest.raises(DatasetError, match="bottom row") as info:
+        ds.load(ref)
+    assert info.value.field == "000002.intrinsic_matrix"
+    with pytest.raises(InputError, match="bottom row"):
+        check_intrinsics(sio.loadmat(root / "set2" / "scene2" / "metadata.mat")["000002"][0, 0]["intrinsic_matrix"])
 
 
 def test_bad_per_frame_meta_names_field_without_prefix(dataset_root):

@@ -84,7 +84,10 @@ def test_load_reads_images_units_and_categories(capture):
          "field 'depth_unit' is in neither"),
         (lambda r: write_json(r / "b" / "0-meta.json", {"K": K, "depth_unit": 0, "instances": {}}), "[depth_unit]"),
         (lambda r: write_json(r / "b" / "0-meta.json", {"K": [[1, 0], [0, 1]], "depth_unit": 1e-3, "instances": {}}),
-         "[K]: expected a finite 3 x 3"),
+         "[K]: must have shape (3, 3), got (2, 2)"),
+        (lambda r: write_json(r / "b" / "0-meta.json", {"K": [[500, 0, 320], [0, float("nan"), 240], [0, 0, 1]],
+                                                         "depth_unit": 1e-3, "instances": {}}),
+         "[K]: has non-finite entries (NaN or inf): K[1, 1] = nan"),
         (lambda r: (r / "b" / "0-meta.json").write_text("{"), "not valid JSON"),
     ],
 )

@@ -11,7 +11,7 @@ from hypothesis.extra.numpy import arrays
 
 from transnet_infer.errors import InputError
 from transnet_infer.geometry import project
-from transnet_infer.pipeline.camera import backproject, check_intrinsics, pixel_rays
+from transnet_infer.pipeline.camera import backproject, pixel_rays
 
 
 @st.composite
@@ -107,30 +107,3 @@ def test_points_behind_the_camera_project_to_nan():
     u, v = project(K, [[0.1, 0.2, 1.0], [0.1, 0.2, 0.0], [0.1, 0.2, -1.0]])
     assert np.isfinite(u[0]) and np.isfinite(v[0])
     assert np.all(np.isnan(u[1:])) and np.all(np.isnan(v[1:]))
-
-
-def test_check_intrinsics_returns_a_float64_copy():
-    K = np.array([[500, 0, 320], [0, 500, 240], [0, 0, 1]], dtype=np.int32)
-    k = check_intrinsics(K)
-    assert k.dtype == np.float64
-    k[0, 0] = 1.0
-    assert K[0, 0] == 500
-
-
-@pytest.mark.parametrize(
-    ("K", "problem"),
-    [
-        (np.eye(3)[:2], "shape"),
-        ([[500, 0, 320], [0, np.nan, 240], [0, 0, 1]], "NaN"),
-        ([[0, 0, 320], [0, 500, 240], [0, 0, 1]], "fx and fy"),
-        ([[500, 0, 320], [0, -500, 240], [0, 0, 1]], "fx and fy"),
-        ([[500, 0, 320], [0, 500, 240], [0, 0, 2]], "bottom row"),
-        ([[500, 0, 320], [0, 500, 240], [0.1, 0, 1]], "bottom row"),
-        ([[1, 1, 320], [1, 1, 240], [0, 0, 1]], "singular"),
-        ("not a matrix", "numeric"),
-    ],
-)
-def test_bad_intrinsics_are_refused(K, problem):
-    with pytest.raises(InputError, match=problem) as info:
-        check_intrinsics(K, argument="camera.K")
-    assert info.value.argument == "camera.K"

@@ -210,9 +210,6 @@ def test_box_from_mask_accepts_label_values_and_jitter():
     ("mask", "kwargs", "argument"),
     [
         (np.zeros((H, W), bool), {}, "mask"),
-        (np.ones((2, H, W), bool), {}, "mask"),
-        (np.ones((H, W), bool), dict(crop_scale=0.0), "crop_scale"),
-        (np.ones((H, W), bool), dict(min_crop_px=-1.0), "min_crop_px"),
         (np.ones((H, W), bool), dict(jitter=(0.0, 0.0)), "jitter"),
         (np.ones((H, W), bool), dict(jitter=(0.0, 0.0, -1.0)), "jitter"),
     ],
@@ -247,19 +244,3 @@ def test_crop_instance_interpolations_and_outside_values():
     outside = vc < -0.5
     assert outside.any()
     assert np.all(rgb_p[outside] == 0) and np.all(depth_p[outside] == 0) and not mask_p[outside].any()
-
-
-@pytest.mark.parametrize(
-    ("rgb", "depth", "mask", "argument"),
-    [
-        (np.zeros((H, W, 3), np.float32), np.zeros((H, W), np.float32), np.ones((H, W), bool), "rgb"),
-        (np.zeros((H, W), np.uint8), np.zeros((H, W), np.float32), np.ones((H, W), bool), "rgb"),
-        (np.zeros((H, W, 3), np.uint8), np.zeros((H, W), np.uint16), np.ones((H, W), bool), "depth"),
-        (np.zeros((H, W, 3), np.uint8), np.zeros((H, W + 1), np.float32), np.ones((H, W), bool), "depth"),
-        (np.zeros((H, W, 3), np.uint8), np.zeros((H, W), np.float32), np.ones((H + 1, W), bool), "mask"),
-    ],
-)
-def test_crop_instance_validates(rgb, depth, mask, argument):
-    with pytest.raises(InputError) as info:
-        crop_instance(rgb, depth, mask, CropBox(10.0, 10.0, 8.0, 8))
-    assert info.value.argument == argument

@@ -120,34 +120,18 @@ def test_no_valid_depth_without_fallback_names_the_patches():
     d[1] = 0.0
     with pytest.raises(InputError, match=r"patches \[1\]"):
         normalize_depth(d, 0.1, 3.0, 0.1, 0.2)
-    with pytest.raises(InputError) as info:
-        normalize_depth(d, 0.1, 3.0, 0.1, 0.2, fallback=np.nan)
-    assert info.value.argument == "fallback"
     _, lo, _ = normalize_depth(d, 0.1, 3.0, 0.1, 0.2, fallback=[5.0, 2.0, 5.0])
     np.testing.assert_allclose(lo[1], 2.0 - 0.02)
 
 
-@pytest.mark.parametrize(
-    "c",
-    [
-        dict(range_min=1.0, range_max=1.0, margin=0.1, min_span=0.2),
-        dict(range_min=-0.1, range_max=1.0, margin=0.1, min_span=0.2),
-        dict(range_min=0.1, range_max=3.0, margin=0.0, min_span=0.2),
-        dict(range_min=0.1, range_max=3.0, margin=0.1, min_span=0.0),
-        dict(range_min=0.1, range_max=np.nan, margin=0.1, min_span=0.2),
-    ],
-)
-def test_bad_constants_are_refused(c):
+def test_a_zero_margin_is_refused():
+    # The manifest allows margin = 0 (docs/SPEC.md §6.2); the other constants are checked there.
     with pytest.raises(InputError) as info:
-        normalize_depth(np.ones((2, 2), np.float32), **c)
+        normalize_depth(np.ones((2, 2), np.float32), range_min=0.1, range_max=3.0, margin=0.0, min_span=0.2)
     assert info.value.argument == "depth_norm"
 
 
-def test_denormalize_shapes():
-    with pytest.raises(InputError):
-        denormalize_depth(np.zeros((3, 4, 4)), np.zeros(2), np.ones(2))
-    with pytest.raises(InputError):
-        denormalize_depth(np.zeros((3, 4, 4)), np.zeros(3), np.ones(2))
+def test_denormalize_a_single_patch():
     np.testing.assert_allclose(denormalize_depth(np.full((2, 2), 0.25), 1.0, 3.0), 1.5)
 
 
@@ -160,18 +144,3 @@ def test_normalize_rgb_matches_a_float64_reference(x):
         ref = (x[..., c].astype(np.float64) / 255.0 - MEAN[c]) / STD[c]
         np.testing.assert_allclose(out[:, c], ref, atol=1e-6)
     np.testing.assert_array_equal(normalize_rgb(x[1], MEAN, STD), out[1:2])
-
-
-@pytest.mark.parametrize(
-    ("x", "mean", "std", "argument"),
-    [
-        (np.zeros((4, 4, 3), np.float32), MEAN, STD, "rgb"),
-        (np.zeros((4, 4, 4), np.uint8), MEAN, STD, "rgb"),
-        (np.zeros((4, 4, 3), np.uint8), MEAN[:2], STD, "rgb_mean"),
-        (np.zeros((4, 4, 3), np.uint8), MEAN, [0.2, 0.0, 0.2], "rgb_std"),
-    ],
-)
-def test_normalize_rgb_refuses_bad_input(x, mean, std, argument):
-    with pytest.raises(InputError) as info:
-        normalize_rgb(x, mean, std)
-    assert info.value.argument == argument

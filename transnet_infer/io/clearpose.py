@@ -26,6 +26,7 @@ import numpy as np
 from ..categories import BY_NAME, category_of_object
 from ..errors import DatasetError, InputError, MissingDependencyError
 from ..geometry import rotation_problem
+from ..inputs import check_intrinsics
 from . import images as imageio
 from .meshes import mesh_box
 from .walk import TreeWalk, natural_key
@@ -36,7 +37,6 @@ SCENE_METADATA = "metadata.mat"
 FRAME_META_SUFFIX = "-meta.mat"
 # Real ClearPose poses are stored as floats with small rounding errors in R.
 ROTATION_TOLERANCE = 1e-3
-_K_LAST_ROW_TOLERANCE = 1e-6
 # Scenes whose parsed metadata.mat stays in memory. scipy decompresses every variable of a
 # compressed file even to read one of them, so a frame costs as much as its whole scene:
 # loading a scene once serves all its frames (a few MB per ClearPose scene).
@@ -373,14 +373,11 @@ def _parse_frame_meta(record: object, path: Path, prefix: str) -> _FrameMeta:
         raise fail("poses", "non-finite value")
 
     k_field, K = numeric("intrinsic_matrix", "camera_intrinsics")
-    if K.shape != (3, 3):
-        raise fail(k_field, f"expected a 3 x 3 matrix, got shape {K.shape}")
-    if not np.isfinite(K).all():
-        raise fail(k_field, f"non-finite value in {K.tolist()}")
-    if np.abs(K[2] - (0.0, 0.0, 1.0)).max() > _K_LAST_ROW_TOLERANCE or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise fail(k_field, f"not an intrinsic matrix (fx, fy > 0, last row 0 0 1): {K.tolist()}")
-    if abs(np.linalg.det(K)) < 1e-12:
-        raise fail(k_field, f"singular matrix {K.tolist()}")
+    # The Estimator's own rule (docs/SPEC.md §1.2), so that a K means the same in every layout.
+    try:
+        K = check_intrinsics(K)
+    except InputError as exc:
+        raise fail(k_field, f"{exc.problem}: {K.tolist()}") from None
 
     _, factor = numeric("factor_depth")
     if factor.size != 1 or not np.isfinite(factor).all() or factor.item() <= 0:

@@ -29,7 +29,7 @@ import numpy as np
 
 from ..categories import BY_ID, category_of_object
 from ..errors import DatasetError, InputError
-from ..pipeline.camera import check_intrinsics
+from ..inputs import check_intrinsics, is_integer, is_number
 from . import images as imageio
 from .walk import TreeWalk, natural_key
 
@@ -113,25 +113,16 @@ def _read_json(path: Path) -> dict[str, Any]:
 
 def parse_intrinsics(value: Any, path: Path) -> np.ndarray:
     """A 3 x 3 intrinsics matrix from JSON; DatasetError naming ``path`` and ``K`` otherwise."""
+    # The Estimator's own rule (docs/SPEC.md §1.2), here so that the error names the file.
     try:
-        K = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise DatasetError(path, f"not a numeric 3 x 3 matrix: {exc}", "K") from exc
-    if K.shape != (3, 3) or not np.isfinite(K).all():
-        raise DatasetError(path, f"expected a finite 3 x 3 matrix, got shape {K.shape}", "K")
-    if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0.0, 0.0, 1.0]):
-        raise DatasetError(path, f"expected fx > 0, fy > 0 and last row [0, 0, 1], got {K.tolist()}", "K")
-    # The Estimator's own check (singular K, say), here so that the error names the file.
-    try:
-        check_intrinsics(K)
+        return check_intrinsics(value)
     except InputError as exc:
-        raise DatasetError(path, f"{exc.problem}: {K.tolist()}", "K") from None
-    return K
+        raise DatasetError(path, exc.problem, "K") from None
 
 
 def parse_depth_unit(value: Any, path: Path) -> float:
     """Metres per raw depth unit from JSON: a finite number > 0."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+    if not is_number(value) or not math.isfinite(value) or value <= 0:
         raise DatasetError(path, f"must be a positive number of metres per raw unit, got {value!r}", "depth_unit")
     return float(value)
 
@@ -164,7 +155,7 @@ def parse_instances(value: Any, path: Path) -> tuple[dict[int, str], list[tuple[
         if not (isinstance(key, str) and key.isdigit() and int(key) > 0):
             raise DatasetError(path, "instance ids must be positive integers (label values)", field)
         instance_id = int(key)
-        if isinstance(given, int) and not isinstance(given, bool):
+        if is_integer(given):
             if given not in BY_ID:
                 raise DatasetError(path, f"category id {given} is not one of {sorted(BY_ID)}", field)
             categories[instance_id] = BY_ID[given].name

@@ -1,8 +1,10 @@
-"""Pinhole camera geometry of SPEC section 1: intrinsics checks, pixel rays, (back-)projection.
+"""Pinhole camera geometry of docs/SPEC.md §1.1, §1.7: pixel rays and back-projection.
 
 Conventions: OpenCV camera frame (x right, y down, z forward), metres; pixel (u, v) = (column,
 row) with integer coordinates at pixel centres, as in ``cv2.projectPoints``. Depth is z-depth.
-Every function reads K; none assumes a particular camera. All arithmetic is float64.
+Every function reads K; none assumes a particular camera. All arithmetic is float64. K is one
+that ``transnet_infer.inputs.check_intrinsics`` accepted (the Estimator and the dataset readers
+check it there); it is not re-checked here.
 """
 
 from __future__ import annotations
@@ -10,52 +12,6 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError
-
-
-def check_intrinsics(K, argument: str = "K") -> np.ndarray:
-    """Validate a pinhole intrinsics matrix and return a float64 copy.
-
-    Parameters
-    ----------
-    K : array_like, shape (3, 3)
-        ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` (a skew ``s`` is allowed).
-    argument : str
-        Name used in error messages.
-
-    Returns
-    -------
-    numpy.ndarray, shape (3, 3), float64
-        A copy of K.
-
-    Raises
-    ------
-    InputError
-        If K is not a finite numeric 3x3 matrix, fx or fy is not positive, the bottom row is not
-        ``[0, 0, 1]``, or K is singular.
-    """
-    try:
-        k = np.array(K, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise InputError(argument, f"must be a numeric 3x3 matrix ({exc})") from None
-    if k.shape != (3, 3):
-        raise InputError(argument, f"must have shape (3, 3), got {k.shape}")
-    if not np.all(np.isfinite(k)):
-        raise InputError(argument, "contains NaN or inf")
-    if not (k[0, 0] > 0 and k[1, 1] > 0):
-        raise InputError(argument, f"fx and fy must be > 0, got fx={k[0, 0]}, fy={k[1, 1]}")
-    if not np.array_equal(k[2], [0.0, 0.0, 1.0]):
-        raise InputError(argument, f"bottom row must be [0, 0, 1], got {k[2].tolist()}")
-    # With bottom row [0, 0, 1], det = fx * fy - s * K[1, 0]; a non-zero K[1, 0] can cancel it.
-    # Judged relative to fx * fy, and apart from it: fx * fy itself over- or underflows for
-    # absurd focal lengths, and the rays divide by det.
-    with np.errstate(over="ignore", under="ignore", invalid="ignore"):
-        relative = 1.0 - (k[0, 1] / k[0, 0]) * (k[1, 0] / k[1, 1])
-        det = k[0, 0] * k[1, 1] * relative
-    if not abs(relative) > 1e-12:
-        raise InputError(argument, "is singular")
-    if not (np.isfinite(det) and abs(det) >= np.finfo(np.float64).tiny):
-        raise InputError(argument, f"determinant fx * fy - s * K[1, 0] = {det} is outside the float64 range")
-    return k
 
 
 def _broadcast(argument: str, *arrays):
@@ -86,7 +42,7 @@ def pixel_rays(K, u, v) -> np.ndarray:
     Parameters
     ----------
     K : array_like, shape (3, 3)
-        Intrinsics.
+        Intrinsics, checked (module docstring).
     u, v : array_like
         Pixel columns and rows, of equal (or broadcastable) shape ``S``.
 
@@ -95,7 +51,7 @@ def pixel_rays(K, u, v) -> np.ndarray:
     numpy.ndarray, shape S + (3,), float64
         Unit vectors in the camera frame (z > 0).
     """
-    k = check_intrinsics(K)
+    k = np.asarray(K, dtype=np.float64)
     u, v = _broadcast("u, v", u, v)
     d = _camera_directions(k, u, v)
     return d / np.linalg.norm(d, axis=-1, keepdims=True)
@@ -107,7 +63,7 @@ def backproject(K, u, v, z) -> np.ndarray:
     Parameters
     ----------
     K : array_like, shape (3, 3)
-        Intrinsics.
+        Intrinsics, checked (module docstring).
     u, v, z : array_like
         Pixel columns, rows and z-depths (metres), of broadcastable shapes (result shape ``S``).
 
@@ -116,6 +72,6 @@ def backproject(K, u, v, z) -> np.ndarray:
     numpy.ndarray, shape S + (3,), float64
         Camera-frame points; ``P[..., 2] == z`` exactly.
     """
-    k = check_intrinsics(K)
+    k = np.asarray(K, dtype=np.float64)
     u, v, z = _broadcast("u, v, z", u, v, z)
     return _camera_directions(k, u, v) * z[..., None]

@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
+from ..inputs import check_int
 
 # The dtypes OpenCV resamples with every interpolation (bool travels as uint8).
 _DTYPES = (np.bool_, np.uint8, np.uint16, np.int16, np.float32, np.float64)
@@ -46,11 +47,8 @@ class CropBox:
             raise InputError("box", f"centre must be finite, got ({self.cx}, {self.cy})")
         if not (np.isfinite(self.side) and self.side > 0):
             raise InputError("box", f"side must be finite and > 0, got {self.side}")
-        p = self.patch_size
-        if isinstance(p, bool) or not isinstance(p, (int, np.integer)) or p < 1:
-            raise InputError("box", f"patch_size must be an integer >= 1, got {p!r}")
         # Store a plain int: a numpy integer would not serialise to JSON like the manifest's value.
-        object.__setattr__(self, "patch_size", int(p))
+        object.__setattr__(self, "patch_size", check_int(self.patch_size, "box.patch_size"))
 
     @property
     def scale(self) -> float:
@@ -92,17 +90,6 @@ class CropBox:
         return self.to_image(i, j)
 
 
-def _check_mask(mask, argument: str = "mask") -> np.ndarray:
-    m = np.asarray(mask)
-    if m.ndim != 2:
-        raise InputError(argument, f"must be a 2-D (H, W) array, got shape {m.shape}")
-    if m.dtype == np.bool_:
-        return m
-    if not (np.issubdtype(m.dtype, np.number)):
-        raise InputError(argument, f"must be boolean or numeric, got dtype {m.dtype}")
-    return m != 0
-
-
 def box_from_mask(mask, crop_scale: float, min_crop_px: float, patch_size: int, jitter=None) -> CropBox:
     """Square crop box of an instance mask.
 
@@ -114,7 +101,7 @@ def box_from_mask(mask, crop_scale: float, min_crop_px: float, patch_size: int, 
     mask : array_like, shape (H, W)
         Instance mask (boolean, or numeric where non-zero is inside).
     crop_scale : float
-        Side over the mask's larger extent (> 0).
+        Side over the mask's larger extent (> 0; the manifest's, checked when it is loaded).
     min_crop_px : float
         Smallest side in image pixels (>= 0).
     patch_size : int
@@ -131,13 +118,11 @@ def box_from_mask(mask, crop_scale: float, min_crop_px: float, patch_size: int, 
     Raises
     ------
     InputError
-        For an empty or malformed mask or out-of-range parameters.
+        For an empty mask or a malformed jitter (training's own argument).
     """
-    m = _check_mask(mask)
-    if not (np.isfinite(crop_scale) and crop_scale > 0):
-        raise InputError("crop_scale", f"must be finite and > 0, got {crop_scale}")
-    if not (np.isfinite(min_crop_px) and min_crop_px >= 0):
-        raise InputError("min_crop_px", f"must be finite and >= 0, got {min_crop_px}")
+    m = np.asarray(mask)
+    if m.dtype != np.bool_:
+        m = m != 0
     rows = np.flatnonzero(m.any(axis=1))
     cols = np.flatnonzero(m.any(axis=0))
     if rows.size == 0:
@@ -210,14 +195,17 @@ def crop_instance(rgb, depth, mask, box: CropBox) -> tuple[np.ndarray, np.ndarra
     RGB is resampled bilinearly, depth and mask by nearest neighbour (bilinear depth across an
     edge invents depths on neither surface). Outside the image: RGB 0, depth 0, mask False.
 
+    The images are used as given, as ``transnet_infer.inputs`` leaves them for the Estimator
+    (the dataset readers give training the same): they are not re-checked here.
+
     Parameters
     ----------
-    rgb : array_like, shape (H, W, 3), uint8
+    rgb : numpy.ndarray, shape (H, W, 3), uint8
         Colour image, channel order R, G, B.
-    depth : array_like, shape (H, W), floating point
+    depth : numpy.ndarray, shape (H, W), floating point
         Raw depth in metres; 0, NaN, inf and negative values are invalid.
-    mask : array_like, shape (H, W)
-        Instance mask (boolean, or numeric where non-zero is inside).
+    mask : numpy.ndarray, shape (H, W), bool
+        Instance mask.
     box : CropBox
         The square to crop.
 
@@ -228,18 +216,7 @@ def crop_instance(rgb, depth, mask, box: CropBox) -> tuple[np.ndarray, np.ndarra
         Metres; every invalid value (also NaN, inf, negative) is 0.
     mask_patch : numpy.ndarray, (P, P) bool
     """
-    rgb = np.asarray(rgb)
-    depth = np.asarray(depth)
-    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-        raise InputError("rgb", f"must be an (H, W, 3) uint8 array, got shape {rgb.shape} dtype {rgb.dtype}")
-    if depth.shape != rgb.shape[:2]:
-        raise InputError("depth", f"must have shape {rgb.shape[:2]} like rgb, got {depth.shape}")
-    if not np.issubdtype(depth.dtype, np.floating):
-        raise InputError("depth", f"must be float metres, got dtype {depth.dtype} (scale raw units first)")
-    m = _check_mask(mask)
-    if m.shape != rgb.shape[:2]:
-        raise InputError("mask", f"must have shape {rgb.shape[:2]} like rgb, got {m.shape}")
     # Nearest resampling copies values unchanged, so invalid values are cleaned on the small patch.
     d = crop_patch(depth.astype(np.float32, copy=False), box, cv2.INTER_NEAREST)
     d[~(np.isfinite(d) & (d > 0))] = 0
-    return crop_patch(rgb, box, cv2.INTER_LINEAR), d, crop_patch(m, box, cv2.INTER_NEAREST)
+    return crop_patch(rgb, box, cv2.INTER_LINEAR), d, crop_patch(mask, box, cv2.INTER_NEAREST)

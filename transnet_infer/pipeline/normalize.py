@@ -5,6 +5,9 @@ Depth, per patch: a range filter turns out-of-range and non-finite values into h
 valid depths are mapped affinely so that ``lo' = lo - margin * span`` goes to 0 and
 ``hi' = hi + margin * span`` to 1, where ``span = max(hi - lo, min_span)``. Valid depths thus land
 in ``[margin / (1 + 2 margin), 1 - margin / (1 + 2 margin)]`` and holes stay exactly 0.
+
+The constants come from a manifest checked when it was loaded, the patches from the crop of
+checked images: neither is re-checked here, except what the manifest does not rule out.
 """
 
 from __future__ import annotations
@@ -12,15 +15,6 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError
-
-
-def _channel_constants(values, argument: str, positive: bool) -> np.ndarray:
-    c = np.asarray(values, dtype=np.float32)
-    if c.shape != (3,) or not np.all(np.isfinite(c)):
-        raise InputError(argument, f"must be 3 finite numbers (R, G, B), got {values!r}")
-    if positive and not np.all(c > 0):
-        raise InputError(argument, f"must be > 0, got {values!r}")
-    return c
 
 
 def normalize_rgb(patches, mean, std) -> np.ndarray:
@@ -39,26 +33,12 @@ def normalize_rgb(patches, mean, std) -> np.ndarray:
         ``(rgb / 255 - mean) / std``; B = 1 for a single patch.
     """
     x = np.asarray(patches)
-    if x.dtype != np.uint8:
-        raise InputError("rgb", f"patches must be uint8, got dtype {x.dtype}")
     if x.ndim == 3:
         x = x[None]
-    if x.ndim != 4 or x.shape[-1] != 3:
-        raise InputError("rgb", f"patches must be (P, P, 3) or (B, P, P, 3), got shape {np.shape(patches)}")
-    m = _channel_constants(mean, "rgb_mean", positive=False)
-    s = _channel_constants(std, "rgb_std", positive=True)
+    m = np.asarray(mean, dtype=np.float32)
+    s = np.asarray(std, dtype=np.float32)
     y = (x.astype(np.float32) / np.float32(255.0) - m) / s
     return np.ascontiguousarray(y.transpose(0, 3, 1, 2))
-
-
-def _check_depth_constants(range_min, range_max, margin, min_span) -> None:
-    if not (np.isfinite(range_min) and np.isfinite(range_max) and 0 <= range_min < range_max):
-        raise InputError("depth_norm", f"needs 0 <= range_min < range_max, got {range_min}, {range_max}")
-    # margin = 0 would map the nearest valid depth to exactly 0, indistinguishable from a hole.
-    if not (np.isfinite(margin) and margin > 0):
-        raise InputError("depth_norm", f"margin must be finite and > 0, got {margin}")
-    if not (np.isfinite(min_span) and min_span > 0):
-        raise InputError("depth_norm", f"min_span must be finite and > 0, got {min_span}")
 
 
 def valid_depth(depth, range_min: float, range_max: float) -> np.ndarray:
@@ -68,6 +48,26 @@ def valid_depth(depth, range_min: float, range_max: float) -> np.ndarray:
     """
     d = np.asarray(depth, dtype=np.float64)
     return np.isfinite(d) & (d > 0) & (d >= range_min) & (d <= range_max)
+
+
+def median_valid_depth(depth, range_min: float, range_max: float) -> float | None:
+    """The fallback of :func:`normalize_depth`: the median of a frame's depths in the range.
+
+    Parameters
+    ----------
+    depth : array_like
+        The frame's depth in metres (any shape).
+    range_min, range_max : float
+        Manifest ``depth_norm`` range (metres).
+
+    Returns
+    -------
+    float or None
+        Median of the depths that pass :func:`valid_depth`; None when none does.
+    """
+    d = np.asarray(depth)
+    valid = d[valid_depth(d, range_min, range_max)]
+    return float(np.median(valid)) if valid.size else None
 
 
 def normalize_depth(depth_patch, range_min, range_max, margin, min_span, fallback=None):
@@ -93,15 +93,16 @@ def normalize_depth(depth_patch, range_min, range_max, margin, min_span, fallbac
     Raises
     ------
     InputError
-        For bad constants or shapes, or a patch without valid depth and no usable fallback.
+        For a margin of 0, or a patch without valid depth and no fallback.
     """
-    _check_depth_constants(range_min, range_max, margin, min_span)
+    # A manifest may say margin = 0 (docs/SPEC.md §6.2), but it would map the nearest valid depth
+    # to exactly 0, indistinguishable from a hole.
+    if not (np.isfinite(margin) and margin > 0):
+        raise InputError("depth_norm", f"margin must be finite and > 0, got {margin}")
     d = np.asarray(depth_patch, dtype=np.float64)
     single = d.ndim == 2
     if single:
         d = d[None]
-    if d.ndim != 3:
-        raise InputError("depth", f"patch must be (P, P) or (B, P, P), got shape {np.shape(depth_patch)}")
     b = d.shape[0]
     valid = valid_depth(d, range_min, range_max)
     has_valid = valid.reshape(b, -1).any(axis=1)
@@ -113,8 +114,6 @@ def normalize_depth(depth_patch, range_min, range_max, margin, min_span, fallbac
             where = "the patch" if single else f"patches {missing.tolist()}"
             raise InputError("depth", f"{where} has no valid depth in [{range_min}, {range_max}] m")
         f = np.broadcast_to(np.asarray(fallback, dtype=np.float64), (b,))
-        if not np.all(np.isfinite(f[missing]) & (f[missing] > 0)):
-            raise InputError("fallback", f"must be a finite depth > 0, got {fallback!r}")
         lo = np.where(has_valid, lo, f)
         hi = np.where(has_valid, hi, f)
     span = np.maximum(hi - lo, min_span)
@@ -145,11 +144,7 @@ def denormalize_depth(normalised, lo, hi) -> np.ndarray:
     x = np.asarray(normalised, dtype=np.float64)
     lo = np.asarray(lo, dtype=np.float64)
     hi = np.asarray(hi, dtype=np.float64)
-    if lo.shape != hi.shape or lo.ndim > 1:
-        raise InputError("lo, hi", f"must be scalars or equal (B,) arrays, got {lo.shape} and {hi.shape}")
     if lo.ndim == 1:
-        if x.ndim == 0 or x.shape[0] != lo.shape[0]:
-            raise InputError("normalised", f"leading axis must be B = {lo.shape[0]}, got shape {x.shape}")
         lo = lo.reshape((-1,) + (1,) * (x.ndim - 1))
         hi = hi.reshape(lo.shape)
     return (lo + x * (hi - lo)).astype(np.float32)

@@ -4,7 +4,7 @@ Stage 2 predicts the object's z and x axes in the camera frame, each with a conf
 rarely orthogonal; both are turned toward each other's normal in the plane they span until the
 angle between them is pi/2, each by a share of the correction proportional to the *other* axis'
 confidence, so the more confident axis moves less. R's columns are then the object's x, y, z axes
-(SPEC section 1), always a proper rotation.
+(docs/SPEC.md §1.5), always a proper rotation.
 """
 
 from __future__ import annotations
