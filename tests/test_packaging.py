@@ -6,6 +6,7 @@ The README's first command is a non-editable install: what is not in the wheel i
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -16,10 +17,19 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 
 
+# What the wheel is built from; a copy, because pip builds in the source tree (build/, egg-info).
+SOURCES = ("pyproject.toml", "README.md", "transnet_infer", "models", "examples/synthetic_scene")
+
+
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("wheel")
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out), str(ROOT)],
+    src, out = tmp_path_factory.mktemp("src"), tmp_path_factory.mktemp("wheel")
+    for name in SOURCES:
+        if (ROOT / name).is_dir():
+            shutil.copytree(ROOT / name, src / name, ignore=shutil.ignore_patterns("__pycache__"))
+        else:
+            shutil.copy2(ROOT / name, src / name)
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out), str(src)],
                    check=True, capture_output=True, text=True)
     (found,) = out.glob("transnet_infer-*.whl")
     return found

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -189,7 +190,8 @@ def test_vis_images_mirror_the_input_tree(baseline, clearpose):
 
 
 def test_bop_csv_matches_the_jsonl(baseline):
-    with open(baseline / "predictions_bop.csv", newline="") as f:
+    # Named as BOP's evaluation parses it, METHOD_DATASET-SPLIT.csv, with the default names.
+    with open(baseline / "transnet_clearpose-test.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     records = load_jsonl(baseline / "predictions.jsonl")
     assert list(rows[0]) == ["scene_id", "im_id", "obj_id", "score", "R", "t", "time"]
@@ -200,8 +202,43 @@ def test_bop_csv_matches_the_jsonl(baseline):
     for row, (scene_id, im_id, obj) in zip(rows, expected, strict=True):
         assert (int(row["scene_id"]), int(row["im_id"]), int(row["obj_id"])) == (scene_id, im_id, obj["object_id"])
         assert np.allclose(np.array(row["R"].split(), float).reshape(3, 3), obj["R"], atol=1e-8)
-        assert np.allclose(np.array(row["t"].split(), float), 1000.0 * np.array(obj["t"]), atol=1e-5)
+        # t is the model origin: the box centre less R times the mesh box's centre (mm).
+        low, high = (np.asarray(b) for b in MESH_BOXES[OBJECTS[obj["object_id"]]])
+        origin = np.array(obj["t"]) - np.array(obj["R"]) @ ((low + high) / 2)
+        assert np.allclose(np.array(row["t"].split(), float), 1000.0 * origin, atol=1e-5)
         assert float(row["time"]) > 0
+
+
+def test_bop_t_of_the_ground_truth_is_the_annotated_model_origin(clearpose):
+    from transnet_infer.batch.output import bop_csv
+    from transnet_infer.io.sources import InputSource
+
+    text, _ = bop_csv(truth_lines(), InputSource(clearpose).model_box_centre)
+    rows = list(csv.DictReader(text.splitlines()))
+    expected = [pose(object_id, f)[1] for f in range(5) for object_id in (1, 2)]
+    assert len(rows) == len(expected)
+    for row, t in zip(rows, expected, strict=True):
+        assert np.allclose(np.array(row["t"].split(), float), 1000.0 * t, atol=1e-6)
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--bop-method", "my_method"], "--bop-method: 'my_method' may not hold '_'"),
+    (["--bop-dataset", "clear-pose"], "--bop-dataset: 'clear-pose' may not hold '-'"),
+    (["--bop-dataset", ""], "--bop-dataset: expected a non-empty name"),
+    (["--bop-method", "a/b"], "--bop-method: 'a/b' may not hold '/'"),
+])
+def test_bad_bop_names_are_refused(clearpose, tmp_path, capsys, args, message):
+    assert main(["predict", str(clearpose), "-o", str(tmp_path / "out"), "--bop", *args]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_bop_names_are_options(clearpose, baseline, tmp_path):
+    out = tmp_path / "out"
+    shutil.copytree(baseline, out)
+    assert main(["predict", str(clearpose), "-o", str(out), "--bop", "--bop-method", "mine-v2", "--bop-dataset",
+                 "cp", *MODEL_ARGS]) == 0
+    assert (out / "mine-v2_cp-test.csv").read_text() == (baseline / "transnet_clearpose-test.csv").read_text()
 
 
 def test_resume_skips_finished_frames(clearpose, baseline, tmp_path, monkeypatch):
@@ -287,8 +324,11 @@ def test_generic_folder_predict(tmp_path):
     assert records[0]["skipped"][0]["object_id"] == 3
     # Frame 1's own meta file replaces the instances: only id 2, category id 1 = bottle.
     assert [(o["object_id"], o["category"]) for o in records[1]["objects"]] == [(2, "bottle")]
-    rows = (out / "predictions_bop.csv").read_text().splitlines()
+    rows = (out / "transnet_clearpose-test.csv").read_text().splitlines()
     assert rows[1].startswith("1,0,1,")  # scene "capture" -> 1; frame 000000 -> 0
+    # No meshes in a generic folder: t stays the box centre, and the run says so.
+    t = np.array(rows[1].split(",")[5].split(), float)
+    assert np.allclose(t, 1000.0 * np.array(records[0]["objects"][0]["t"]), atol=1e-5)
 
 
 def test_workers_give_the_same_predictions(clearpose, baseline, tmp_path):
@@ -451,6 +491,42 @@ def test_eval_refuses_a_generic_folder(tmp_path, capsys):
     folder = make_folder(tmp_path / "capture")
     assert main(["eval", str(folder), "--pred", str(write_jsonl(tmp_path / "p.jsonl", []))]) == 2
     assert "ClearPose" in capsys.readouterr().err
+
+
+def test_eval_refuses_the_predictions_of_another_input(clearpose, tmp_path, capsys):
+    lines = truth_lines()
+    lines.insert(2, {"frame": "set9/scene9/000007", "objects": []})
+    lines.append({"frame": "set9/scene9/000008", "objects": []})
+    pred = write_jsonl(tmp_path / "p.jsonl", lines)
+    assert main(["eval", str(clearpose), "--pred", str(pred)]) == 2
+    captured = capsys.readouterr()
+    assert f"error: --pred: {pred} holds predictions of frames not in {clearpose} (first: 'set9/scene9/000007')" \
+        in captured.err
+    assert captured.out == ""
+
+
+def test_eval_reports_average_precision_beside_the_percentages(clearpose, tmp_path, capsys):
+    from transnet_infer.evaluation import METRIC_KEYS
+
+    lines = truth_lines()
+    lines[0]["objects"][0]["t"][0] += 0.03  # the first cup fails 2cm
+    lines[0]["objects"][0]["score"] = 0.5  # and is ranked last among the cups
+    report = eval_json(clearpose, write_jsonl(tmp_path / "p.jsonl", lines), tmp_path)
+    assert set(report["ap"]) == {"per_category", "mean"}
+    assert list(report["ap"]["mean"]) == list(METRIC_KEYS) == report["metrics"]
+    assert set(report["ap"]["per_category"]) == {"bottle", "water_cup"}
+    cup_ap = report["ap"]["per_category"]["water_cup"]
+    # 2cm: four hits first (precision 1 up to recall 0.8), then the miss: AP 80 %, as the percentage.
+    assert report["per_category"]["water_cup"]["2cm"] == 80.0 and cup_ap["2cm"] == pytest.approx(80.0)
+    assert cup_ap["5cm"] == pytest.approx(100.0) and report["ap"]["mean"]["5cm"] == pytest.approx(100.0)
+    # With the miss ranked first, precision is below 1 at every recall: the envelope gives each
+    # recall step of 0.2 the best precision at or after it, 4/5: AP 64 % < the percentage.
+    lines[0]["objects"][0]["score"] = 2.0
+    report = eval_json(clearpose, write_jsonl(tmp_path / "p.jsonl", lines), tmp_path)
+    assert report["ap"]["per_category"]["water_cup"]["2cm"] == pytest.approx(100.0 * 4 * 0.2 * 4 / 5)
+    text = capsys.readouterr().out
+    assert "NOCS-style average precision (percent) of the predictions ranked by score" in text
+    assert "| AP " in text and "3D50_nocs" in text
 
 
 def test_info_lists_versions_hashes_and_providers(capsys):

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import TransNetError
+from .output import DEFAULT_BOP_DATASET, DEFAULT_BOP_METHOD
 
 VIS_DIR = "vis"
 DEFAULT_BATCH_SIZE = 4
@@ -51,6 +52,8 @@ class PredictOptions:
     out: Path
     vis: bool = False
     bop: bool = False
+    bop_method: str = DEFAULT_BOP_METHOD  # the BOP file is OUT/<bop_method>_<bop_dataset>-test.csv
+    bop_dataset: str = DEFAULT_BOP_DATASET
     overwrite: bool = False
     fail_fast: bool = False
     models: Path | None = None

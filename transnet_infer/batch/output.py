@@ -14,16 +14,23 @@ from __future__ import annotations
 import json
 import os
 import re
-import tempfile
-from collections.abc import Iterable, Mapping, Sequence
+import secrets
+import stat
+import string
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from ..errors import DatasetError, InputError, OutputError
 
 PREDICTIONS = "predictions.jsonl"
-BOP_CSV = "predictions_bop.csv"
 BOP_SCENE_IDS = "bop_scene_ids.json"
+BOP_SPLIT = "test"
+DEFAULT_BOP_METHOD = "transnet"
+DEFAULT_BOP_DATASET = "clearpose"
+LOCK = ".lock"
 BOP_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
 
 
@@ -57,7 +64,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     path = Path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        fd, tmp = _create_temporary(path)
     except OSError as exc:
         raise _cannot_write(path, exc) from exc
     try:
@@ -74,15 +81,42 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     _fsync_dir(path.parent)
 
 
-# The temporary names atomic_write_bytes makes (tempfile.mkstemp: 8 random characters).
+# The temporary names atomic_write_bytes makes: .<file>.<8 random characters>.tmp.
 _TEMPORARY = re.compile(r"^\..+\.[A-Za-z0-9_]{8}\.tmp$")
+_RANDOM_CHARACTERS = string.ascii_letters + string.digits + "_"
+
+
+def _create_temporary(path: Path) -> tuple[int, str]:
+    """A new, empty temporary file beside ``path``: (descriptor, name).
+
+    Created with mode 0o666 so that the umask applies as it does to a plain ``open``
+    (tempfile.mkstemp's 0o600 would make every output private). When ``path`` exists, the
+    temporary takes its permissions, as overwriting it in place would keep them.
+    """
+    while True:
+        suffix = "".join(secrets.choice(_RANDOM_CHARACTERS) for _ in range(8))
+        tmp = str(path.parent / f".{path.name}.{suffix}.tmp")
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
+        except FileExistsError:
+            continue
+        break
+    try:
+        os.chmod(tmp, stat.S_IMODE(path.stat().st_mode))
+    except FileNotFoundError:
+        pass
+    except OSError:
+        os.close(fd)
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return fd, tmp
 
 
 def remove_stale_temporaries(out_dir: Path) -> int:
     """Delete the temporary files that a killed run left under ``out_dir``; returns how many.
 
-    Only names of the form atomic_write_bytes makes are touched. A run owns its output folder,
-    so at start-up no other writer can be holding one of them.
+    Only names of the form atomic_write_bytes makes are touched. A run holds its output
+    folder's :class:`OutputLock`, so no other writer can be holding one of them.
     """
     removed = 0
     for folder, _, files in os.walk(out_dir):
@@ -91,6 +125,52 @@ def remove_stale_temporaries(out_dir: Path) -> int:
                 Path(folder, name).unlink(missing_ok=True)
                 removed += 1
     return removed
+
+
+class OutputLock:
+    """The output folder of one ``predict`` run, locked against a second run: ``OUT/.lock``.
+
+    An exclusive ``flock`` on the file, taken without waiting. The operating system releases
+    it when the process ends, however it ends, so a killed run leaves no stale lock behind. The
+    file holds the holder's pid, for the message of the run that is refused. Where ``fcntl``
+    does not exist (Windows) no lock is taken (docs/CLI.md).
+
+    Raises
+    ------
+    OutputError
+        The folder cannot be made or the lock file written, or another run holds the lock.
+    """
+
+    def __init__(self, out_dir: Path):
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OutputError(out_dir, f"cannot make the output folder: {exc.strerror or exc}") from exc
+        path = out_dir / LOCK
+        try:
+            self._file = open(path, "a+", encoding="utf-8")  # noqa: SIM115 (closed by release)
+        except OSError as exc:
+            raise _cannot_write(path, exc) from exc
+        try:
+            import fcntl
+        except ImportError:
+            return
+        try:
+            fcntl.flock(self._file.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            self._file.seek(0)
+            holder = self._file.read().strip() or "a process"
+            self._file.close()
+            raise OutputError(out_dir, f"in use by another predict run ({holder}, lock {path}); wait until it "
+                                       "ends or give another output folder") from exc
+        self._file.seek(0)
+        self._file.truncate()
+        self._file.write(f"pid {os.getpid()}\n")
+        self._file.flush()
+
+    def release(self) -> None:
+        """Let the next run in (closing the file drops the lock)."""
+        self._file.close()
 
 
 def atomic_write_png(path: Path, rgb) -> None:
@@ -256,6 +336,25 @@ class PredictionsFile:
 # ---------------------------------------------------------------- BOP results CSV
 
 
+def bop_csv_name(method: str = DEFAULT_BOP_METHOD, dataset: str = DEFAULT_BOP_DATASET) -> str:
+    """``METHOD_DATASET-SPLIT.csv``, the name the BOP toolkit's evaluation parses (split ``test``).
+
+    Raises
+    ------
+    InputError
+        METHOD is empty or holds ``_``, DATASET is empty or holds ``_`` or ``-`` (either would
+        make the name ambiguous to that parser), or either holds a blank or a path separator.
+    """
+    for argument, value, forbidden in (("--bop-method", method, "_"), ("--bop-dataset", dataset, "_-")):
+        if not isinstance(value, str) or not value:
+            raise InputError(argument, f"expected a non-empty name, got {value!r}")
+        bad = sorted({c for c in value if c in forbidden or c in "/\\" or c.isspace()})
+        if bad:
+            raise InputError(argument, f"{value!r} may not hold {' or '.join(repr(c) for c in bad)}: the file is "
+                                       "named METHOD_DATASET-SPLIT.csv and BOP's tools split the name there")
+    return f"{method}_{dataset}-{BOP_SPLIT}.csv"
+
+
 def bop_scene_ids(scene_keys: Iterable[str]) -> dict[str, int]:
     """BOP ``scene_id`` of each scene key (``"<set>/<scene>"``), given in input order.
 
@@ -285,12 +384,19 @@ def _number(x: float) -> str:
     return format(float(x), ".9g")
 
 
-def bop_csv(records: Sequence[Mapping[str, Any]]) -> tuple[str, dict[str, int]]:
+def bop_csv(
+    records: Sequence[Mapping[str, Any]], model_box_centre: Callable[[int], Any] | None = None
+) -> tuple[str, dict[str, int]]:
     """The BOP results CSV of prediction lines, and the scene id mapping used.
 
     Rows: ``scene_id,im_id,obj_id,score,R,t,time`` with R row-major (9 numbers) and t in
     millimetres (3 numbers), space-separated; time is the frame's estimation time in seconds
     (``timings.total``), or -1 when the line has none. Failed frames give no rows.
+
+    BOP's t is the model origin, ours the box centre (docs/SPEC.md §1.5). ``model_box_centre``
+    gives c, the centre of an object's mesh box in model coordinates, per object id (or None
+    where no mesh is known); t is then written as ``t_box - R c``. Without it, or where it
+    gives None, t stays the box centre.
     """
     scenes: dict[str, list[str]] = {}
     for r in records:
@@ -303,8 +409,12 @@ def bop_csv(records: Sequence[Mapping[str, Any]]) -> tuple[str, dict[str, int]]:
         scene, frame_id = r["frame"].rsplit("/", 1) if "/" in r["frame"] else ("", r["frame"])
         time_s = r.get("timings", {}).get("total", -1)
         for obj in r.get("objects", ()):
+            t_m = np.asarray(obj["t"], dtype=np.float64)
+            centre = model_box_centre(obj["object_id"]) if model_box_centre is not None else None
+            if centre is not None:
+                t_m = t_m - np.asarray(obj["R"], dtype=np.float64) @ np.asarray(centre, dtype=np.float64)
             R = " ".join(_number(x) for row in obj["R"] for x in row)
-            t = " ".join(_number(1000.0 * x) for x in obj["t"])
+            t = " ".join(_number(1000.0 * x) for x in t_m)
             rows.append(
                 f"{scene_ids[scene]},{image_ids[scene][frame_id]},{obj['object_id']},{_number(obj['score'])},"
                 f"{R},{t},{_number(time_s)}"

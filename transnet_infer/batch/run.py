@@ -25,7 +25,16 @@ from ..errors import (
 from ..io.sources import InputSource
 from .local import parallel_records, serial_records
 from .options import DEFAULT_BATCH_SIZE, ENGINES, PredictOptions, RayOptions, SetupError, Summary, vis_path
-from .output import BOP_CSV, BOP_SCENE_IDS, PredictionsFile, atomic_write_bytes, bop_csv
+from .output import (
+    BOP_SCENE_IDS,
+    DEFAULT_BOP_DATASET,
+    DEFAULT_BOP_METHOD,
+    OutputLock,
+    PredictionsFile,
+    atomic_write_bytes,
+    bop_csv,
+    bop_csv_name,
+)
 from .progress import Progress
 
 
@@ -55,13 +64,32 @@ class _StopFlag:
 
 
 def run_predict(opts: PredictOptions, out_stream=None, err_stream=None) -> int:
-    """Run ``predict``; returns the exit status (0, 1 when a frame failed, 2 on setup errors, 130)."""
+    """Run ``predict``; returns the exit status (0, 1 when a frame failed, 2 on setup errors, 130).
+
+    The output folder is locked for the run (:class:`OutputLock`): a second run into it is
+    refused with exit status 2 instead of duplicating the work.
+    """
     out_stream = out_stream or sys.stdout
     err_stream = err_stream or sys.stderr
     start = time.perf_counter()
     try:
+        bop_name = bop_csv_name(opts.bop_method, opts.bop_dataset)
         source = InputSource(opts.input)
-        keys = source.keys()
+        lock = OutputLock(opts.out)
+    except TransNetError as exc:
+        print(f"error: {exc}", file=err_stream)
+        return EXIT_USAGE
+    try:
+        return _run_locked(opts, source, bop_name, start, out_stream, err_stream)
+    finally:
+        lock.release()
+
+
+def _run_locked(opts: PredictOptions, source: InputSource, bop_name: str, start: float, out_stream,
+                err_stream) -> int:
+    """The run itself, with OUT locked."""
+    keys = source.keys()
+    try:
 
         def done(record: dict) -> bool:
             return "error" not in record and (not opts.vis or vis_path(opts.out, record["frame"]).is_file())
@@ -122,15 +150,19 @@ def run_predict(opts: PredictOptions, out_stream=None, err_stream=None) -> int:
     try:
         lines = predictions.finish()
         if opts.bop:
-            text, scene_ids = bop_csv(lines)
-            atomic_write_bytes(opts.out / BOP_CSV, text.encode("utf-8"))
+            text, scene_ids = bop_csv(lines, source.model_box_centre)
+            atomic_write_bytes(opts.out / bop_name, text.encode("utf-8"))
             atomic_write_bytes(opts.out / BOP_SCENE_IDS, (json.dumps(scene_ids, indent=1) + "\n").encode("utf-8"))
-    except OutputError as exc:
+    except TransNetError as exc:  # an output that cannot be written, or a mesh that cannot be read for --bop
         print(f"error: {exc}", file=err_stream)
         return EXIT_USAGE
     summary.seconds = time.perf_counter() - start
     print(summary.text(), file=out_stream)
     print(f"wrote {predictions.path}", file=out_stream)
+    if opts.bop:
+        where = ("the model origin (from the meshes)" if source.layout == "clearpose"
+                 else "the box centre (no meshes in a generic folder)")
+        print(f"wrote {opts.out / bop_name} (t: {where})", file=out_stream)
     if summary.failed:
         status = EXIT_FAILED
     if summary.interrupted:
@@ -145,6 +177,8 @@ def predict_dataset(
     engine: str = "local",
     vis: bool = False,
     bop: bool = False,
+    bop_method: str = DEFAULT_BOP_METHOD,
+    bop_dataset: str = DEFAULT_BOP_DATASET,
     overwrite: bool = False,
     fail_fast: bool = False,
     models: str | Path | None = None,
@@ -184,6 +218,7 @@ def predict_dataset(
     InputError
         An option out of range, or one that the chosen engine does not take; the message names it.
     """
+    bop_csv_name(bop_method, bop_dataset)
     if engine not in ENGINES:
         raise InputError("engine", f"must be one of {ENGINES}, got {engine!r}")
     for name, value in (("workers", workers), ("batch_size", batch_size), ("actors", actors)):
@@ -198,7 +233,8 @@ def predict_dataset(
     ray = (RayOptions(address=address, actors=actors, batch_size=batch_size, ray_initialized=ray_initialized,
                       num_cpus=num_cpus) if engine == "ray" else None)
     opts = PredictOptions(
-        input=Path(input), out=Path(out), vis=vis, bop=bop, overwrite=overwrite, fail_fast=fail_fast,
+        input=Path(input), out=Path(out), vis=vis, bop=bop, bop_method=bop_method, bop_dataset=bop_dataset,
+        overwrite=overwrite, fail_fast=fail_fast,
         models=Path(models) if models is not None else None, providers=providers, threads=threads,
         num_points=num_points, seed=seed, precision=precision, backend=backend, workers=workers, progress=progress,
         ray=ray,

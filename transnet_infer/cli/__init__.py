@@ -12,6 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from .. import __version__
+from ..errors import EXIT_INTERRUPTED
 
 
 def _positive_int(text: str) -> int:
@@ -86,7 +87,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ClearPose-layout root, set or scene, or a generic folder (docs/CLI.md)")
     p.add_argument("-o", "--out", type=Path, required=True, metavar="OUT", help="output folder")
     p.add_argument("--vis", action="store_true", help="also draw boxes and axes: OUT/vis/<frame key>.png")
-    p.add_argument("--bop", action="store_true", help="also write OUT/predictions_bop.csv (BOP results format)")
+    p.add_argument("--bop", action="store_true",
+                   help="also write OUT/METHOD_DATASET-test.csv (BOP results format) and OUT/bop_scene_ids.json")
+    p.add_argument("--bop-method", default="transnet", metavar="METHOD",
+                   help="METHOD of the BOP file name, without '_' (default transnet)")
+    p.add_argument("--bop-dataset", default="clearpose", metavar="DATASET",
+                   help="DATASET of the BOP file name, without '_' or '-' (default clearpose)")
     p.add_argument("--overwrite", action="store_true", help="start afresh instead of resuming")
     p.add_argument("--fail-fast", action="store_true", help="stop at the first frame that fails")
     p.add_argument("--workers", type=_positive_int, default=1, metavar="W",
@@ -130,7 +136,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``transnet-infer``; returns the exit status."""
+    """Entry point of ``transnet-infer``; returns the exit status.
+
+    A Ctrl-C that arrives before a command has set up its own handling (while numpy, opencv
+    and onnxruntime are being imported, say) exits 130 with one line instead of a traceback.
+    """
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(sys.argv[1:] if argv is None else list(argv))
     if args.command == "predict":

@@ -26,16 +26,29 @@ def _text(result: dict[str, Any]) -> str:
     parts = [
         f"{result['frames']} frames, {sum(report.counts.values())} ground-truth instances, "
         f"{sum(report.matched.values())} with a prediction; {len(result['failed_frames'])} failed frames, "
-        f"{len(result['missing_frames'])} frames without a line, {len(result['foreign_frames'])} lines of frames "
-        f"not in INPUT (ignored), {report.category_mismatches} category mismatches",
+        f"{len(result['missing_frames'])} frames without a line, {report.category_mismatches} category mismatches",
         "",
         "Percent of ground-truth instances within each threshold (exact 3D IoU):",
         metrics.format_pose_report(report, exact),
         "",
         "NOCS-compatible 3D IoU (legacy computation, only to compare with published tables):",
         metrics.format_pose_report(report, nocs),
+        "",
+        "NOCS-style average precision (percent) of the predictions ranked by score, same thresholds "
+        "(docs/METRICS.md):",
+        _ap_table(report, exact),
+        "",
+        _ap_table(report, nocs),
     ]
     return "\n".join(parts)
+
+
+def _ap_table(report, keys: list[str]) -> str:
+    from ..evaluation.tables import markdown_table
+
+    rows = [[c, *(f"{d[k]:.1f}" for k in keys)] for c, d in report.ap_per_category.items()]
+    rows.append(["mean", *(f"{report.ap_mean[k]:.1f}" for k in keys)])
+    return markdown_table(["AP", *keys], rows)
 
 
 def run_eval(input_path: Path, pred_path: Path, json_to: str | None = None, plots: Path | None = None) -> int:

@@ -26,7 +26,8 @@ def _ray_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -> R
 def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     """Run ``predict`` with parsed arguments; returns the exit status."""
     return run_predict(PredictOptions(
-        input=args.input, out=args.out, vis=args.vis, bop=args.bop, overwrite=args.overwrite,
+        input=args.input, out=args.out, vis=args.vis, bop=args.bop, bop_method=args.bop_method,
+        bop_dataset=args.bop_dataset, overwrite=args.overwrite,
         fail_fast=args.fail_fast, models=args.models, providers=args.providers, threads=args.threads,
         num_points=args.num_points, seed=args.seed, precision=args.precision, backend=args.backend,
         workers=args.workers,

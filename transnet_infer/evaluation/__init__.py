@@ -1,6 +1,6 @@
 """Evaluation (docs/SPEC.md §5, docs/METRICS.md): pose errors, exact and NOCS-compatible 3D IoU,
-the pose report, depth and normal metrics, tables, and scoring a predictions file against a
-dataset. Only numpy; the plots import matplotlib when asked for.
+the pose report with NOCS-style average precision, depth and normal metrics, tables, and scoring
+a predictions file against a dataset. Only numpy; the plots import matplotlib when asked for.
 """
 
 from .iou import box_iou, intersection_volume, iou_3d
@@ -16,6 +16,7 @@ from .report import (
     InstanceErrors,
     PoseRecord,
     PoseReport,
+    average_precision,
     evaluate_poses,
     instance_errors,
     records_from_predictions,
@@ -37,6 +38,7 @@ __all__ = [
     "NormalMetrics",
     "PoseRecord",
     "PoseReport",
+    "average_precision",
     "box_iou",
     "evaluate_poses",
     "format_pixel_metrics",

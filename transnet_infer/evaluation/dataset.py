@@ -40,12 +40,18 @@ def read_predictions(path: Path) -> list[dict[str, Any]]:
     return lines
 
 
-def ground_truth(input_path: Path) -> tuple[list[str], list[dict[str, Any]]]:
-    """Frame keys and the visible ground-truth instances of a ClearPose-layout input."""
+def _clearpose_source(input_path: Path) -> InputSource:
     source = InputSource(input_path)
     if source.layout != "clearpose":
         raise InputError("INPUT", f"{input_path} is a generic folder; eval needs the ground truth of a "
                                   "ClearPose-layout dataset (objects.csv, metadata.mat, meshes)")
+    return source
+
+
+def ground_truth(input: Path | InputSource) -> tuple[list[str], list[dict[str, Any]]]:
+    """Frame keys and the visible ground-truth instances of a ClearPose-layout input (a path or
+    an InputSource already open on one)."""
+    source = input if isinstance(input, InputSource) else _clearpose_source(input)
     records = []
     for key in source.keys():
         frame = source.load(key)
@@ -55,9 +61,23 @@ def ground_truth(input_path: Path) -> tuple[list[str], list[dict[str, Any]]]:
 
 
 def evaluation(input_path: Path, pred_path: Path) -> dict[str, Any]:
-    """The report (PoseReport) and the frame bookkeeping of one evaluation."""
-    keys, truth = ground_truth(input_path)
+    """The report (PoseReport) and the frame bookkeeping of one evaluation.
+
+    Raises
+    ------
+    InputError
+        The predictions hold a frame that is not in INPUT: they are another input's (scoring
+        them would print a table of failures that says nothing), as ``predict`` refuses them.
+    """
+    source = _clearpose_source(input_path)
     lines = read_predictions(pred_path)
+    known = set(source.keys())
+    # Checked before the ground truth is read: that reads every frame.
+    foreign = next((r["frame"] for r in lines if r["frame"] not in known), None)
+    if foreign is not None:
+        raise InputError("--pred", f"{pred_path} holds predictions of frames not in {input_path} (first: "
+                                   f"{foreign!r}); give the predictions of this input")
+    keys, truth = ground_truth(source)
     seen = {r["frame"] for r in lines}
     report = evaluate_poses(truth, records_from_predictions(lines))
     return {
@@ -65,5 +85,4 @@ def evaluation(input_path: Path, pred_path: Path) -> dict[str, Any]:
         "frames": len(keys),
         "failed_frames": [r["frame"] for r in lines if "error" in r],
         "missing_frames": [k for k in keys if k not in seen],
-        "foreign_frames": sorted(seen - set(keys)),
     }

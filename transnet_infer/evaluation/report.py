@@ -1,4 +1,5 @@
-"""The pose report: per-instance errors, threshold metrics per category, accuracy curves."""
+"""The pose report: per-instance errors, threshold metrics per category, NOCS-style average
+precision, accuracy curves (docs/METRICS.md)."""
 
 from __future__ import annotations
 
@@ -16,7 +17,8 @@ from .nocs_iou import iou_3d_nocs
 from .pose_errors import Box, rotation_error_deg, symmetry_of, translation_error_cm
 
 # (key, max rotation deg or None, max translation cm or None, min exact IoU or None,
-#  min NOCS IoU or None). Pose thresholds pass with <= and IoU thresholds with >=, as NOCS does.
+#  min NOCS IoU or None). Pose thresholds pass with <= and IoU thresholds with a strict >, as in
+#  the NOCS code (an IoU exactly on the threshold fails).
 _THRESHOLDS: tuple[tuple[str, float | None, float | None, float | None, float | None], ...] = (
     ("3D25", None, None, 0.25, None),
     ("3D50", None, None, 0.50, None),
@@ -38,7 +40,6 @@ _THRESHOLDS: tuple[tuple[str, float | None, float | None, float | None, float | 
 METRIC_KEYS: tuple[str, ...] = tuple(k for k, *_ in _THRESHOLDS)
 
 
-
 def _grid(stop: float, num: int) -> np.ndarray:
     g = np.linspace(0.0, stop, num)
     g.setflags(write=False)
@@ -58,7 +59,9 @@ class PoseRecord:
     """One instance's pose and size: a ground-truth or a predicted one (SPEC 4 fields).
 
     ``frame`` is the frame key (``"<set>/<scene>/<frame id>"``), ``object_id`` the instance's
-    label value; (frame, object_id) matches a prediction to its ground truth.
+    label value; (frame, object_id) matches a prediction to its ground truth. ``score`` ranks a
+    prediction for the average precision (SPEC 4.3: 1.0 when none was given); ground truth
+    ignores it.
     """
 
     frame: str
@@ -67,12 +70,16 @@ class PoseRecord:
     R: np.ndarray
     t: np.ndarray
     size: np.ndarray
+    score: float = 1.0
 
     @classmethod
-    def make(cls, frame: str, object_id: int, category: str, R: Any, t: Any, size: Any) -> PoseRecord:
+    def make(cls, frame: str, object_id: int, category: str, R: Any, t: Any, size: Any,
+             score: Any = 1.0) -> PoseRecord:
         """Validated record with read-only float64 arrays."""
         box = Box.make(R, t, size, name=f"{frame}#{object_id}")
-        return cls(str(frame), int(object_id), str(category), box.R, box.t, box.size)
+        if isinstance(score, bool) or not isinstance(score, (int, float, np.number)) or not math.isfinite(score):
+            raise InputError(f"{frame}#{object_id}.score", f"expected a finite number, got {score!r}")
+        return cls(str(frame), int(object_id), str(category), box.R, box.t, box.size, float(score))
 
     @property
     def box(self) -> Box:
@@ -100,7 +107,8 @@ class InstanceErrors:
 class AccuracyCurves:
     """Fraction (0..1) of ground-truth instances within each threshold, for plotting.
 
-    Rotation and translation: error <= threshold; IoU: IoU >= threshold. Unmatched instances
+    Rotation and translation: error <= threshold; IoU: IoU > threshold (strict, as the
+    threshold metrics: the IoU curves start below 1 at 0 and end at 0 at 1). Unmatched instances
     are failures at every threshold. ``per_category[c]`` and ``mean`` map "rotation",
     "translation", "iou", "iou_nocs" to arrays aligned with the threshold arrays.
     """
@@ -133,6 +141,9 @@ class PoseReport:
         Categories with at least one ground-truth instance, in the order of categories.py.
     mean : mapping metric key -> percent
         Mean over those categories.
+    ap_per_category, ap_mean : the same shape
+        NOCS-style average precision (percent) of the score-ranked predictions, per metric key
+        (:func:`average_precision`).
     counts : mapping category -> int
         Ground-truth instances per category.
     matched : mapping category -> int
@@ -148,6 +159,8 @@ class PoseReport:
 
     per_category: Mapping[str, Mapping[str, float]]
     mean: Mapping[str, float]
+    ap_per_category: Mapping[str, Mapping[str, float]]
+    ap_mean: Mapping[str, float]
     counts: Mapping[str, int]
     matched: Mapping[str, int]
     unmatched_predictions: int
@@ -160,6 +173,7 @@ class PoseReport:
             "metrics": list(METRIC_KEYS),
             "per_category": {c: dict(d) for c, d in self.per_category.items()},
             "mean": dict(self.mean),
+            "ap": {"per_category": {c: dict(d) for c, d in self.ap_per_category.items()}, "mean": dict(self.ap_mean)},
             "counts": dict(self.counts),
             "matched": dict(self.matched),
             "unmatched_predictions": self.unmatched_predictions,
@@ -180,7 +194,7 @@ def _as_record(rec: PoseRecord | Mapping[str, Any], argument: str) -> PoseRecord
     missing = [k for k in _RECORD_FIELDS if k not in rec]
     if missing:
         raise InputError(argument, f"missing field(s) {missing}")
-    return PoseRecord.make(*(rec[k] for k in _RECORD_FIELDS))
+    return PoseRecord.make(*(rec[k] for k in _RECORD_FIELDS), rec.get("score", 1.0))
 
 
 def records_from_predictions(lines: Iterable[Mapping[str, Any]]) -> list[PoseRecord]:
@@ -193,7 +207,7 @@ def records_from_predictions(lines: Iterable[Mapping[str, Any]]) -> list[PoseRec
             missing = [k for k in _RECORD_FIELDS[1:] if k not in obj]
             if missing:
                 raise InputError(f"predictions[{n}].objects[{j}]", f"missing field(s) {missing}")
-            out.append(PoseRecord.make(line["frame"], *(obj[k] for k in _RECORD_FIELDS[1:])))
+            out.append(PoseRecord.make(line["frame"], *(obj[k] for k in _RECORD_FIELDS[1:]), obj.get("score", 1.0)))
     return out
 
 
@@ -230,9 +244,9 @@ def _passes(errs: list[InstanceErrors]) -> dict[str, np.ndarray]:
         if t_max is not None:
             ok &= tra <= t_max
         if iou_min is not None:
-            ok &= iou >= iou_min
+            ok &= iou > iou_min
         if nocs_min is not None:
-            ok &= iou_n >= nocs_min
+            ok &= iou_n > nocs_min
         out[key] = ok
     return out
 
@@ -245,9 +259,64 @@ def _curves(errs: list[InstanceErrors]) -> dict[str, np.ndarray]:
     return {
         "rotation": (rot[None, :] <= _CURVE_GRIDS["rotation"][:, None]).mean(axis=1),
         "translation": (tra[None, :] <= _CURVE_GRIDS["translation"][:, None]).mean(axis=1),
-        "iou": (iou[None, :] >= _CURVE_GRIDS["iou"][:, None]).mean(axis=1),
-        "iou_nocs": (iou_n[None, :] >= _CURVE_GRIDS["iou_nocs"][:, None]).mean(axis=1),
+        "iou": (iou[None, :] > _CURVE_GRIDS["iou"][:, None]).mean(axis=1),
+        "iou_nocs": (iou_n[None, :] > _CURVE_GRIDS["iou_nocs"][:, None]).mean(axis=1),
     }
+
+
+def average_precision(scores: Any, hits: Any, n_truth: int) -> float:
+    """Average precision (0..1) of score-ranked detections, interpolated as NOCS does.
+
+    Parameters
+    ----------
+    scores : (n,) float
+        One score per detection.
+    hits : (n,) bool
+        Whether each detection is a true positive (at the threshold in question).
+    n_truth : int
+        Ground-truth instances (the recall's denominator); 0 gives NaN.
+
+    The detections are ranked by score, highest first; equal scores keep their given order (a
+    stable sort: NOCS's ``argsort()[::-1]`` would reverse them). Precision and recall after each
+    rank are padded with (recall 0, precision 0) in front and (recall 1, precision 0) behind;
+    each precision becomes the maximum of those at its rank and after (the VOC envelope); AP is
+    the sum, over the ranks where the recall grows, of the recall step times the precision
+    there.
+    """
+    if n_truth <= 0:
+        return math.nan
+    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+    hits = np.asarray(hits, dtype=bool).reshape(-1)
+    order = np.argsort(-scores, kind="stable")
+    found = np.cumsum(hits[order])
+    precision = np.concatenate([[0.0], found / np.arange(1, len(found) + 1), [0.0]])
+    recall = np.concatenate([[0.0], found / n_truth, [1.0]])
+    precision = np.maximum.accumulate(precision[::-1])[::-1]
+    steps = np.flatnonzero(recall[1:] != recall[:-1]) + 1
+    return float(np.sum((recall[steps] - recall[steps - 1]) * precision[steps]))
+
+
+def _ap_table(
+    by_cat: Mapping[str, list[InstanceErrors]], preds: Mapping[tuple[str, int], PoseRecord],
+    gts: Mapping[tuple[str, int], PoseRecord],
+) -> dict[str, dict[str, float]]:
+    """Percent AP per category and metric key. The detections of a category are its
+    predictions: a true positive where its ground truth (same key and category) passes the
+    threshold; a false positive where it has none or one of another category."""
+    table = {}
+    for category, errs in by_cat.items():
+        passes = _passes(errs)
+        index = {(e.frame, e.object_id): i for i, e in enumerate(errs)}
+        detections = [(key, p.score) for key, p in preds.items() if p.category == category]
+        scores = [score for _, score in detections]
+        truth_index = [index.get(key) if key in gts and gts[key].category == category else None
+                       for key, _ in detections]
+        table[category] = {
+            metric: 100.0 * average_precision(
+                scores, [i is not None and bool(ok[i]) for i in truth_index], len(errs))
+            for metric, ok in passes.items()
+        }
+    return table
 
 
 def evaluate_poses(
@@ -301,6 +370,9 @@ def evaluate_poses(
     }
     mean = {k: float(np.mean([d[k] for d in per_category.values()])) if per_category else math.nan
             for k in METRIC_KEYS}
+    ap_per_category = _ap_table(by_cat, preds, gts)
+    ap_mean = {k: float(np.mean([d[k] for d in ap_per_category.values()])) if ap_per_category else math.nan
+               for k in METRIC_KEYS}
     cat_curves = {c: _curves(errs) for c, errs in by_cat.items()}
     mean_curves = {
         k: np.mean([d[k] for d in cat_curves.values()], axis=0) if cat_curves else np.full(len(g), math.nan)
@@ -309,6 +381,8 @@ def evaluate_poses(
     return PoseReport(
         per_category=per_category,
         mean=mean,
+        ap_per_category=ap_per_category,
+        ap_mean=ap_mean,
         counts={c: len(errs) for c, errs in by_cat.items()},
         matched={c: sum(e.matched for e in errs) for c, errs in by_cat.items()},
         unmatched_predictions=unmatched,

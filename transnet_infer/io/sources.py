@@ -87,10 +87,28 @@ class InputSource:
             self._dataset = FolderDataset(path)
         self.tree_notes = self._dataset.tree_notes
         self._refs = {ref.key: ref for ref in self._dataset.refs()}
+        self._box_centres: dict[int, np.ndarray | None] = {}
 
     def keys(self) -> list[str]:
         """Frame keys in input order."""
         return list(self._refs)
+
+    def model_box_centre(self, object_id: int) -> np.ndarray | None:
+        """Centre of an object's mesh box in model coordinates (t_model = t_box - R c, SPEC 1.5).
+
+        None where no mesh is known: a generic folder, or an id that objects.csv does not list.
+        DatasetError when the mesh exists in name but cannot be read.
+        """
+        if object_id not in self._box_centres:
+            name = self._dataset.objects.get(object_id) if self.layout == "clearpose" else None
+            if name is None:
+                self._box_centres[object_id] = None
+            else:
+                from .clearpose import mesh_path
+                from .meshes import mesh_box
+
+                self._box_centres[object_id] = mesh_box(mesh_path(self._dataset.root, name))[0]
+        return self._box_centres[object_id]
 
     def load(self, key: str) -> FrameInput:
         """Read one frame; DatasetError (naming the file) when it cannot be used."""
