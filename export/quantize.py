@@ -241,10 +241,10 @@ def stage1_metrics(
 ) -> dict[str, dict]:
     """Depth and normal errors of stage 1 against the ground truth of a dataset, in patch space.
 
-    Every annotated instance of every frame is cropped and normalised with the runtime's functions
-    (as ``Estimator.estimate`` does), run through the ``precision`` graph and denormalised; the
-    ground-truth depth and normals are resampled to the same patch (nearest) and scored inside
-    the instance's patch mask with ``transnet_infer.evaluation`` (SPEC 5 definitions, pooled over
+    Every annotated instance of every frame goes through ``Estimator.stage1`` with the
+    ``precision`` graph (as ``export/train/report.py`` scores stage 1); the ground-truth depth
+    and normals are resampled to the same patch (nearest) and scored inside the instance's patch
+    mask with ``transnet_infer.evaluation`` (docs/SPEC.md §5.8, §5.9 definitions, pooled over
     patches: an image pixel counts once per patch sample, so this is for comparing graphs, not
     for reporting against the paper).
 
@@ -255,44 +255,22 @@ def stage1_metrics(
     """
     import cv2
 
-    from transnet_infer.pipeline import crop, normalize
+    from transnet_infer.estimator import Estimator
     from transnet_infer.evaluation import DepthAccumulator, NormalAccumulator
     from transnet_infer.io import ClearPoseDataset
+    from transnet_infer.pipeline import crop
 
-    models = ModelSet(model_dir, threads=threads, precision=precision)
-    m = models.manifest
-    dn = m.depth_norm
+    estimator = Estimator(model_dir, threads=threads, precision=precision)
     depth_acc, normal_acc, patches = DepthAccumulator(), NormalAccumulator(), 0
     dataset = ClearPoseDataset(root, load_true=True)
     for ref in dataset.refs():
         frame = dataset.load(ref)
-        rgbs, depths, masks, gt_d, gt_n = [], [], [], [], []
-        for inst in frame.instances:
-            mask = frame.label == inst.object_id
-            if not mask.any():
-                continue
-            box = crop.box_from_mask(mask, m.crop_scale, m.min_crop_px, m.patch_size)
-            rgb, depth, mask_p = crop.crop_instance(frame.rgb, frame.depth, mask, box)
-            rgbs.append(rgb)
-            depths.append(depth)
-            masks.append(mask_p)
-            gt_d.append(crop.crop_patch(frame.depth_true, box, cv2.INTER_NEAREST))
-            gt_n.append(crop.crop_patch(frame.normals, box, cv2.INTER_NEAREST))
-        if not rgbs:
-            continue
-        valid = normalize.valid_depth(frame.depth, dn.range_min, dn.range_max)
-        fallback = float(np.median(frame.depth[valid])) if valid.any() else None
-        d_norm, lo, hi = normalize.normalize_depth(
-            np.stack(depths), dn.range_min, dn.range_max, dn.margin, dn.min_span, fallback=fallback
-        )
-        out = models.run("stage1", {"rgb": normalize.normalize_rgb(np.stack(rgbs), m.rgb_mean, m.rgb_std),
-                                    "depth": d_norm[:, None]}, chunk=16)
-        depth_c = normalize.denormalize_depth(out["depth_out"][:, 0], lo, hi)
-        normals = np.transpose(out["normals"], (0, 2, 3, 1))
-        for i in range(len(rgbs)):
-            depth_acc.add(depth_c[i], gt_d[i], masks[i])
-            normal_acc.add(normals[i], gt_n[i], masks[i])
-        patches += len(rgbs)
+        categories = {i.object_id: i.category for i in frame.instances}
+        found, _ = estimator.stage1(frame.rgb, frame.depth, frame.label, categories)
+        for p in found:
+            depth_acc.add(p.completed_depth, crop.crop_patch(frame.depth_true, p.box, cv2.INTER_NEAREST), p.mask)
+            normal_acc.add(p.normals, crop.crop_patch(frame.normals, p.box, cv2.INTER_NEAREST), p.mask)
+        patches += len(found)
     return {"depth": depth_acc.result().to_dict(), "normals": normal_acc.result().to_dict(), "patches": patches}
 
 

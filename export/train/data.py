@@ -207,14 +207,8 @@ def context_window(mask: np.ndarray, settings: CacheSettings) -> tuple[int, int,
     return x0, y0, x1, y1
 
 
-def frame_fallback(depth: np.ndarray, range_min: float, range_max: float) -> float | None:
-    """Median of the frame's raw depths inside the range, as ``Estimator`` computes it."""
-    valid = depth[(depth >= range_min) & (depth <= range_max)]
-    return float(np.median(valid)) if valid.size else None
-
-
 def _frame_windows(frame, settings: CacheSettings) -> list[InstanceWindow]:
-    fallback = frame_fallback(frame.depth, settings.range_min, settings.range_max)
+    fallback = normalize.median_valid_depth(frame.depth, settings.range_min, settings.range_max)
     if fallback is None:
         return []  # the Estimator refuses such a frame as well
     out = []

@@ -28,7 +28,8 @@ from transnet_infer.io import (
     mesh_box,
     read_objects_csv,
 )
-from transnet_infer.io.clearpose import _parse_frame_meta, nearest_rotation
+from transnet_infer.io.clearpose import nearest_rotation
+from transnet_infer.io.mat import parse_frame_meta
 
 H, W = 12, 16
 FACTOR = 4000.0
@@ -275,7 +276,7 @@ def test_every_scipy_struct_shape_gives_the_same_fields(tmp_path, squeeze_me, st
         fields = frame_fields(5, ids=ids)
         sio.savemat(path, {"000000": fields})
         record = sio.loadmat(path, squeeze_me=squeeze_me, struct_as_record=struct_as_record)["000000"]
-        meta = _parse_frame_meta(record, path, "000000.")
+        meta = parse_frame_meta(record, path, "000000.")
         np.testing.assert_array_equal(meta.object_ids, ids)
         np.testing.assert_array_equal(meta.poses, np.moveaxis(fields["poses"], 2, 0))
         np.testing.assert_array_equal(meta.K, K)
@@ -286,7 +287,7 @@ def test_frame_without_objects(tmp_path):
     path = tmp_path / "m.mat"
     fields = frame_fields(5, ids=())
     sio.savemat(path, {"000000": fields})
-    meta = _parse_frame_meta(sio.loadmat(path)["000000"], path, "")
+    meta = parse_frame_meta(sio.loadmat(path)["000000"], path, "")
     assert meta.object_ids.shape == (0,) and meta.poses.shape == (0, 3, 4)
 
 

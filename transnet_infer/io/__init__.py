@@ -1,4 +1,4 @@
-"""Dataset readers. The ClearPose layout (SPEC 3) serves real ClearPose and generated data; the
+"""Dataset readers (docs/SPEC.md §3.1). The ClearPose layout serves real ClearPose and generated data; the
 generic folder layout (docs/CLI.md) serves captures without pose annotations.
 
 Importing this package does not import scipy; reading a .mat file does (the ``data`` extra).
@@ -7,7 +7,6 @@ Importing this package does not import scipy; reading a .mat file does (the ``da
 from .clearpose import (
     ClearPoseDataset,
     Frame,
-    FrameRef,
     Instance,
     box_centred_translation,
     category_mean_sizes,
@@ -16,6 +15,7 @@ from .clearpose import (
     read_objects_csv,
 )
 from .folder import FolderDataset, FolderFrame, FolderFrameRef
+from .frames import FrameRef
 from .meshes import load_obj_vertices, mesh_box
 
 __all__ = [

@@ -1,4 +1,4 @@
-"""Reader of the ClearPose dataset layout (SPEC 3); real ClearPose and generated data alike.
+"""Reader of the ClearPose dataset layout (docs/SPEC.md §3.2); real ClearPose and generated data alike.
 
 ```
 <root>/objects.csv                    id,name per line
@@ -7,10 +7,9 @@
 <root>/<set>/<scene>/<frame>-{color,depth,depth_true,label,normal_true}.png
 ```
 
-Poses are returned box-centred (SPEC 1: ``t_box = t + R c`` with c the centre of the mesh's tight
-box) with the mesh's box extents as the size. Metadata fields are read by name through a small
-accessor that accepts every shape scipy.io gives a MATLAB struct. scipy is imported only when a
-.mat file is read (the ``data`` extra).
+Poses are returned box-centred (docs/SPEC.md §1.5: ``t_box = t + R c`` with c the centre of the
+mesh's tight box) with the mesh's box extents as the size. The .mat metadata is read and checked
+in ``mat.py``.
 """
 
 from __future__ import annotations
@@ -24,12 +23,13 @@ from pathlib import Path
 import numpy as np
 
 from ..categories import BY_NAME, category_of_object
-from ..errors import DatasetError, InputError, MissingDependencyError
+from ..errors import DatasetError, InputError
 from ..geometry import rotation_problem
-from ..inputs import check_intrinsics
 from . import images as imageio
+from .frames import FrameRef
+from .mat import parse_frame_meta, read_mat
 from .meshes import mesh_box
-from .walk import TreeWalk, natural_key
+from .walk import TreeWalk, file_problem, natural_key
 
 OBJECTS_CSV = "objects.csv"
 MODEL_DIR = "model"
@@ -112,15 +112,6 @@ class Frame:
     skipped: tuple[tuple[int, str, str], ...]
 
 
-@dataclass(frozen=True)
-class FrameRef:
-    """Where a frame is: its key, its scene folder and its frame id. Nothing is read."""
-
-    key: str
-    scene_dir: Path
-    frame_id: str
-
-
 # ---------------------------------------------------------------- small pure helpers
 
 
@@ -183,8 +174,9 @@ def read_objects_csv(path: str | Path) -> dict[int, str]:
         Missing file, a malformed row or a duplicate id (``field`` names the line number).
     """
     path = Path(path)
-    if not path.is_file():
-        raise DatasetError(path, "missing file")
+    problem = file_problem(path)
+    if problem:
+        raise DatasetError(path, problem)
     try:
         text = path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as exc:
@@ -266,132 +258,6 @@ def category_mean_sizes(root: str | Path, object_ids: Iterable[int] | None = Non
     }
 
 
-# ---------------------------------------------------------------- .mat access
-
-
-def _scipy_io():
-    try:
-        import scipy.io
-    except ImportError as exc:
-        raise MissingDependencyError("scipy", "data", "reading ClearPose .mat files") from exc
-    return scipy.io
-
-
-def _read_mat(path: Path, *, names_only: bool = False):
-    """``scipy.io.loadmat`` (or, with ``names_only``, the variable names from ``whosmat``).
-
-    Every failure becomes a DatasetError naming the file.
-    """
-    scipy_io = _scipy_io()
-    if not path.is_file():
-        raise DatasetError(path, "missing file")
-    try:
-        if names_only:
-            return [name for name, _shape, _cls in scipy_io.whosmat(str(path))]
-        return scipy_io.loadmat(str(path))
-    except NotImplementedError as exc:
-        raise DatasetError(path, "MATLAB v7.3 (HDF5) files are not supported; save as v7 or older") from exc
-    except Exception as exc:  # scipy raises many types (ValueError, zlib.error, EOFError, ...) on bad files
-        raise DatasetError(path, f"unreadable .mat file: {exc}") from exc
-
-
-def _unwrap(value: object) -> object:
-    """Strip the one-element arrays scipy.io wraps around MATLAB structs and cells."""
-    while isinstance(value, np.ndarray) and value.size == 1 and (value.dtype == object or value.dtype.names):
-        value = value.reshape(-1)[0]
-    return value
-
-
-def _struct_field(record: object, name: str) -> object | None:
-    """Field ``name`` of a MATLAB struct as scipy.io returns it, or None when absent.
-
-    Accepts a dict (top-level variables of a per-frame file), a structured array or np.void
-    (``struct_as_record=True``, squeezed or not) and scipy's ``mat_struct``
-    (``struct_as_record=False``), each possibly inside one-element object arrays.
-    """
-    record = _unwrap(record)
-    if isinstance(record, dict):
-        value = record.get(name)
-    elif isinstance(record, np.void) and record.dtype.names:
-        value = record[name] if name in record.dtype.names else None
-    elif hasattr(record, "_fieldnames"):
-        value = getattr(record, name, None)
-    else:
-        raise TypeError(f"not a MATLAB struct but {type(record).__name__}")
-    return None if value is None else _unwrap(value)
-
-
-@dataclass(frozen=True)
-class _FrameMeta:
-    object_ids: np.ndarray  # (n,) int64
-    poses: np.ndarray  # (n, 3, 4) float64
-    K: np.ndarray
-    factor_depth: float
-
-
-def _parse_frame_meta(record: object, path: Path, prefix: str) -> _FrameMeta:
-    """Validate and normalise one frame's metadata fields; ``prefix`` qualifies field names."""
-
-    def fail(field: str, problem: str) -> DatasetError:
-        return DatasetError(path, problem, prefix + field)
-
-    def numeric(*names: str, required: bool = True) -> tuple[str, np.ndarray | None]:
-        """(the name found, its value as float64) of the first present field among ``names``."""
-        for name in names:
-            try:
-                value = _struct_field(record, name)
-            except TypeError as exc:
-                raise DatasetError(path, str(exc), prefix.rstrip(".") or None) from exc
-            if value is not None:
-                try:
-                    return name, np.asarray(value, dtype=np.float64)
-                except (TypeError, ValueError) as exc:
-                    raise fail(name, f"not numeric ({type(value).__name__})") from exc
-        if required:
-            aliases = f" (nor its alias {', '.join(names[1:])})" if names[1:] else ""
-            raise fail(names[0], "missing field" + aliases)
-        return names[0], None
-
-    _, ids = numeric("cls_indexes")
-    if ids.ndim > 2 or (ids.ndim == 2 and ids.size and 1 not in ids.shape):
-        raise fail("cls_indexes", f"expected n x 1 object ids, got shape {ids.shape}")
-    ids = ids.reshape(-1)
-    if not (np.isfinite(ids).all() and np.array_equal(ids, np.rint(ids))):
-        raise fail("cls_indexes", f"object ids must be integers, got {ids.tolist()}")
-    n = ids.size
-    if len(set(ids.tolist())) != n:
-        raise fail("cls_indexes", f"an object id appears twice: {ids.astype(np.int64).tolist()}")
-
-    _, poses = numeric("poses")
-    if n == 1 and poses.shape == (3, 4):
-        poses = poses[:, :, None]
-    if n == 0 and poses.size == 0:
-        poses = np.zeros((3, 4, 0))
-    if poses.shape != (3, 4, n):
-        raise fail("poses", f"expected 3 x 4 x {n} (one [R | t] per object id), got shape {poses.shape}")
-    if not np.isfinite(poses).all():
-        raise fail("poses", "non-finite value")
-
-    k_field, K = numeric("intrinsic_matrix", "camera_intrinsics")
-    # The Estimator's own rule (docs/SPEC.md §1.2), so that a K means the same in every layout.
-    try:
-        K = check_intrinsics(K)
-    except InputError as exc:
-        raise fail(k_field, f"{exc.problem}: {K.tolist()}") from None
-
-    _, factor = numeric("factor_depth")
-    if factor.size != 1 or not np.isfinite(factor).all() or factor.item() <= 0:
-        raise fail("factor_depth", f"expected one finite value > 0 (units per metre), got {factor.tolist()}")
-
-    for name, width in (("center", 2), ("bbox", 4)):
-        _, value = numeric(name, required=False)
-        if value is not None and value.size != n * width:
-            raise fail(name, f"expected {n} x {width} values, got shape {value.shape}")
-
-    # K is copied: the record may be a cached scene's, and the Frame's K is the caller's to keep.
-    return _FrameMeta(ids.astype(np.int64), np.moveaxis(poses, 2, 0), K.copy(), float(factor.item()))
-
-
 # ---------------------------------------------------------------- the dataset
 
 
@@ -457,7 +323,7 @@ class ClearPoseDataset:
     def _frame_ids(scene: Path) -> list[str]:
         metadata = scene / SCENE_METADATA
         if metadata.is_file():
-            ids = _read_mat(metadata, names_only=True)
+            ids = read_mat(metadata, names_only=True)
         else:
             ids = [path.name[: -len(FRAME_META_SUFFIX)] for path in scene.glob(f"*{FRAME_META_SUFFIX}")]
         return sorted(ids, key=natural_key)
@@ -492,7 +358,7 @@ class ClearPoseDataset:
                 raise DatasetError(metadata, "no such frame", ref.frame_id)
             return metadata, variables[ref.frame_id], f"{ref.frame_id}."
         frame_meta = ref.scene_dir / f"{ref.frame_id}{FRAME_META_SUFFIX}"
-        variables = _read_mat(frame_meta)
+        variables = read_mat(frame_meta)
         return frame_meta, {k: v for k, v in variables.items() if not k.startswith("__")}, ""
 
     def _scene_variables(self, metadata: Path) -> dict:
@@ -500,7 +366,7 @@ class ClearPoseDataset:
         if metadata in self._scene_metadata:
             self._scene_metadata.move_to_end(metadata)
         else:
-            self._scene_metadata[metadata] = _read_mat(metadata)
+            self._scene_metadata[metadata] = read_mat(metadata)
             if len(self._scene_metadata) > _SCENE_CACHE_SIZE:
                 self._scene_metadata.popitem(last=False)
         return self._scene_metadata[metadata]
@@ -523,7 +389,7 @@ class ClearPoseDataset:
             file and, for metadata, the field.
         """
         meta_path, record, prefix = self._frame_record(ref)
-        meta = _parse_frame_meta(record, meta_path, prefix)
+        meta = parse_frame_meta(record, meta_path, prefix)
         unit = 1.0 / meta.factor_depth
 
         def image_path(suffix: str) -> Path:

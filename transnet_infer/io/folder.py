@@ -31,6 +31,7 @@ from ..categories import BY_ID, category_of_object
 from ..errors import DatasetError, InputError
 from ..inputs import check_intrinsics, is_integer, is_number
 from . import images as imageio
+from .frames import FrameRef
 from .walk import TreeWalk, natural_key
 
 COLOR_SUFFIX = "-color.png"
@@ -41,13 +42,8 @@ FOLDER_META = "camera.json"
 META_FIELDS = ("K", "depth_unit", "instances")
 
 
-@dataclass(frozen=True)
-class FolderFrameRef:
-    """Where a frame of a generic folder is: its key, its folder and its frame id. Nothing is read."""
-
-    key: str
-    scene_dir: Path
-    frame_id: str
+# The generic folder's frames are referred to like ClearPose's: one type, under its older name too.
+FolderFrameRef = FrameRef
 
 
 @dataclass(frozen=True, eq=False)
@@ -197,7 +193,7 @@ class FolderDataset:
             raise DatasetError(path, f"no *{COLOR_SUFFIX} in this folder or below it")
         base = self.root.parent
         self._refs = [
-            FolderFrameRef(f"{folder.relative_to(base).as_posix()}/{frame_id}", folder, frame_id)
+            FrameRef(f"{folder.relative_to(base).as_posix()}/{frame_id}", folder, frame_id)
             for folder in folders
             for frame_id in sorted(
                 (p.name[: -len(COLOR_SUFFIX)] for p in folder.glob(f"*{COLOR_SUFFIX}")), key=natural_key
@@ -207,7 +203,7 @@ class FolderDataset:
     def __repr__(self) -> str:
         return f"FolderDataset(root={str(self.root)!r}, frames={len(self._refs)})"
 
-    def refs(self) -> list[FolderFrameRef]:
+    def refs(self) -> list[FrameRef]:
         """Every frame: folders depth first in natural order, frames in natural order of their ids."""
         return list(self._refs)
 
@@ -215,14 +211,17 @@ class FolderDataset:
         return len(self._refs)
 
     @staticmethod
-    def metadata(ref: FolderFrameRef) -> tuple[dict[str, Any], dict[str, Path]]:
+    def metadata(ref: FrameRef) -> tuple[dict[str, Any], dict[str, Path]]:
         """The frame's merged JSON fields and, per field, the file it came from.
 
         ``<id>-meta.json`` overrides ``camera.json`` field by field; a field in neither is an error.
         """
         fields: dict[str, Any] = {}
         sources: dict[str, Path] = {}
-        for path in (ref.scene_dir / FOLDER_META, ref.scene_dir / f"{ref.frame_id}{FRAME_META_SUFFIX}"):
+        places = (ref.scene_dir / FOLDER_META, ref.scene_dir / f"{ref.frame_id}{FRAME_META_SUFFIX}")
+        for path in places:
+            if path.is_dir():
+                raise DatasetError(path, "is a directory, not a JSON file")
             if path.is_file():
                 data = _read_json(path)
                 for name in META_FIELDS:
@@ -230,14 +229,14 @@ class FolderDataset:
                         fields[name], sources[name] = data[name], path
         for name in META_FIELDS:
             if name not in fields:
-                raise DatasetError(
-                    ref.scene_dir / f"{ref.frame_id}{FRAME_META_SUFFIX}",
-                    f"field {name!r} is in neither this file nor {FOLDER_META} of the folder",
-                    name,
-                )
+                found = [p.name for p in places if p.is_file()]
+                state = (f"{' and '.join(found)} {'exist' if len(found) > 1 else 'exists'} without it" if found
+                         else "neither file exists")
+                raise DatasetError(ref.scene_dir, f"field {name!r} is in neither {places[0].name} nor "
+                                                  f"{places[1].name} of this folder ({state})", name)
         return fields, sources
 
-    def load(self, ref: FolderFrameRef) -> FolderFrame:
+    def load(self, ref: FrameRef) -> FolderFrame:
         """Read and validate one frame.
 
         Raises
