@@ -1,33 +1,37 @@
-"""Speed of ``Estimator.estimate`` and of its parts, against the same weights in torch eager.
+"""Speed of ``Estimator.estimate`` on every backend and precision, against the same weights in torch eager.
 
-    python benchmarks/speed.py [--repeats 20] [--threads N] [--models DIR] [--precision fp32|int8]
-        [--checkpoint-stage1 S1 --checkpoint-stage2 S2] [--memory-frames 1000] [--json OUT]
+    python benchmarks/speed.py [--models DIR] [--threads N] [--repeats 20] [--pipelines LIST]
+        [--conditions idle,busy] [--checkpoint-stage1 S1 --checkpoint-stage2 S2] [--memory-frames 1000]
+        [--json OUT]
+
+Pipelines, side by side in one run (``--pipelines``, default all): ``onnxruntime-fp32`` (the
+default Estimator), ``onnxruntime-int8``, ``openvino-fp32``, ``openvino-bf16``, ``openvino-int8``
+(stage 1 from the QDQ graph, stage 2 in bf16), ``torch-fp32`` (eager) and ``torch-bf16`` (eager
+under ``torch.autocast("cpu", torch.bfloat16)``). Their calls alternate within each repeat, so
+every pipeline sees the same machine load; compare only ratios measured within one run.
 
 Frames: the first frame of examples/synthetic_scene (640 x 480 RGB and raw depth) with 1, 3 and
 6 instance masks synthesised on it (discs of 40 px radius on a 3 x 2 grid, categories in SPEC
 order). Stage cost does not depend on a mask's shape (each patch is resampled to P x P).
 
-Weights: the torch nets come from the checkpoints or, without them, are freshly seeded
-(``--seed``, default widths); they are exported with ``export.to_onnx.export_models`` to a temporary
-model folder, which the ONNX pipeline runs, so both pipelines run identical weights. With
-``--models DIR`` the ONNX pipeline runs DIR instead; the torch column then needs the checkpoints DIR
-was exported from (their parity with DIR is checked on the first frame). ``--precision int8``
-without ``--models`` quantises the temporary folder (export/quantize.py, calibrated on the example
-scene: a speed measurement, not an accuracy one).
+Conditions (``--conditions``): ``idle`` (nothing started by the script) and ``busy`` (one
+competing process spinning on a core for the whole measurement).
 
-The torch pipeline is the Estimator itself with its two graph calls answered by the torch modules
-(eval mode, ``torch.no_grad``, ``torch.set_num_threads`` = the ONNX threads): cropping, normalisation,
-sampling and rotation recovery are the same numpy code. ONNX and torch calls alternate, so both see
-the same machine load; the ratio is taken within the run. With ``--precision int8`` an fp32 ONNX
-pipeline on the same folder alternates with them too, for the int8 stage-1 speed-up.
+Weights: ``--models`` (default: the shipped models). The torch nets get the graphs' own weights,
+rebuilt from the ONNX initializers (export/nets/from_onnx.py), or from checkpoints if given; their
+parity with onnxruntime is checked on the 6-instance frame before anything is timed. The int8
+pipelines need a ``stage1_int8`` graph: when the folder has none, a copy of it gets one,
+quantised by export/quantize.py on the example scene (12 patches: a speed measurement, not an
+accuracy one).
 
 Reported: median, quartiles and min/max of the whole call and of each part (FrameEstimate.timings);
-the process's peak RSS during each pipeline's calls (VmHWM, reset before each call); multiply-adds
-of each stage counted from the ONNX graphs (Conv, MatMul, Gemm; shapes from ONNX shape inference)
-and the rate reached, as a fraction of what onnxruntime and numpy reach on a 2048 x 2048 matrix
-product here; ``import transnet_infer`` and ``Estimator()`` times; ``transnet-infer predict``
-frames/s at 1 and 2 workers; and, with ``--memory-frames``, RSS over that many consecutive frames
-in a process without torch.
+the share of the call outside the two graphs; ratios against onnxruntime fp32, OpenVINO bf16
+against torch bf16, busy against idle; multiply-adds of each stage counted from the ONNX graphs
+(Conv, MatMul, Gemm; shapes from ONNX shape inference) and the rate reached, as a fraction of the
+machine's matrix-product rate at that stage's precision (fp32, bf16, int8: the best of onnxruntime,
+numpy, OpenVINO and torch on a 2048 x 2048 product here); ``import`` and ``Estimator()`` times per
+pipeline; ``transnet-infer predict`` frames/s; and, with ``--memory-frames``, RSS over that many
+consecutive frames in a process without torch, for onnxruntime fp32 and OpenVINO bf16.
 
 ``--pin-malloc`` fixes glibc malloc's mmap and trim thresholds (``mallopt``) before the pipelines
 are built. By default glibc returns large freed blocks to the OS and adapts the thresholds as it
@@ -45,6 +49,7 @@ import copy
 import ctypes
 import ctypes.util
 import importlib.metadata
+import importlib.util
 import json
 import os
 import platform
@@ -63,15 +68,19 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from transnet_infer.models import ModelSet, load_manifest  # noqa: E402
+from transnet_infer.models import load_manifest  # noqa: E402
 
 EXAMPLE = REPO / "examples" / "synthetic_scene"
 INSTANCE_COUNTS = (1, 3, 6)
 DISC_RADIUS_PX = 40
 PARTS = ("crop", "stage1", "points", "stage2", "rotation", "total")
+PIPELINES = ("onnxruntime-fp32", "onnxruntime-int8", "openvino-fp32", "openvino-bf16", "openvino-int8",
+             "torch-fp32", "torch-bf16")
+REFERENCE = "onnxruntime-fp32"
+CONDITIONS = ("idle", "busy")
 PEAK_N = 2048
 WARMUP = 2
-# Torch against ONNX on the first frame: both compute in float32, in different orders.
+# Torch against onnxruntime on the 6-instance frame: both compute in float32, in different orders.
 PARITY_ATOL = 1e-3
 # Calibration patches of an int8 graph made for timing only.
 INT8_PATCHES = 12  # every instance of the example scene
@@ -168,67 +177,53 @@ class TorchModels:
 
     It has the interface the Estimator uses of a ModelSet (``manifest``, ``providers``,
     ``model_dir``, ``precision``, ``run``), so everything around the nets stays the same code.
+    ``bf16`` runs each call under CPU autocast to bfloat16 (outputs cast back to float32).
     """
 
-    def __init__(self, onnx_models: ModelSet, stage1, stage2):
+    def __init__(self, onnx_models, stage1, stage2, bf16: bool):
         import torch
 
         from export.nets import STAGE1_OUTPUTS, STAGE2_OUTPUTS
 
-        self._torch = torch
+        self._torch, self._bf16 = torch, bf16
         self.manifest, self.model_dir = onnx_models.manifest, onnx_models.model_dir
-        self.providers, self.precision = ("torch-eager",), "fp32"
+        self.providers, self.precision = ("torch-eager",), "bf16" if bf16 else "fp32"
+        self.backend, self.device = "torch", "cpu"
+        self.stages = {s: {"graph": "torch eager", "precision": self.precision} for s in ("stage1", "stage2")}
         self._nets = {"stage1": (stage1.eval(), STAGE1_OUTPUTS), "stage2": (stage2.eval(), STAGE2_OUTPUTS)}
 
     def run(self, stage: str, feeds: Mapping[str, np.ndarray], chunk: int) -> dict[str, np.ndarray]:
+        torch = self._torch
         net, names = self._nets[stage]
         order = ("rgb", "depth") if stage == "stage1" else ("points", "xyz", "category")
         n = len(feeds[order[0]])
         parts = []
-        with self._torch.no_grad():
+        autocast = torch.autocast("cpu", dtype=torch.bfloat16) if self._bf16 else contextlib.nullcontext()
+        with torch.no_grad(), autocast:
             for s in range(0, n, chunk):
-                args = [self._torch.from_numpy(np.ascontiguousarray(feeds[k][s : s + chunk], np.float32))
-                        for k in order]
-                parts.append([o.numpy() for o in net(*args)])
+                args = [torch.from_numpy(np.ascontiguousarray(feeds[k][s : s + chunk], np.float32)) for k in order]
+                parts.append([o.float().numpy() for o in net(*args)])
         return {name: np.concatenate([p[i] for p in parts]) for i, name in enumerate(names)}
 
 
-def torch_estimator(onnx_estimator, stage1, stage2):
+def torch_estimator(onnx_estimator, stage1, stage2, bf16: bool = False):
     """A copy of an Estimator whose two graph calls run the torch modules instead."""
     est = copy.copy(onnx_estimator)
     # Only the graph calls change; validation, crop, sampling and rotation are the Estimator's own code.
-    est._models = TorchModels(onnx_estimator._models, stage1, stage2)
+    est._models = TorchModels(onnx_estimator._models, stage1, stage2, bf16)
     return est
 
 
-def torch_nets(args: argparse.Namespace):
-    """(stage1, stage2, provenance) from the checkpoints, or freshly seeded default nets."""
-    import torch
-
-    from export.nets import DepthNet, NormalNet, PointformerNet, Stage1Net
-    from export.to_onnx import load_checkpoint
-
+def torch_nets(args: argparse.Namespace, folder: Path):
+    """(stage1, stage2): from the checkpoints if given, else rebuilt from the folder's ONNX initializers."""
     if args.checkpoint_stage1 is not None:
-        s1, _ = load_checkpoint(args.checkpoint_stage1, "stage1")
-        s2, _ = load_checkpoint(args.checkpoint_stage2, "stage2")
-        data = f"checkpoints {args.checkpoint_stage1}, {args.checkpoint_stage2}"
-        return s1, s2, {"trained": True, "data_seed": None, "data": data, "command": "benchmarks/speed.py"}
-    torch.manual_seed(args.seed)
-    return (Stage1Net(DepthNet(), NormalNet()), PointformerNet(),
-            {"trained": False, "data_seed": None, "init_seed": args.seed,
-             "data": "none (untrained, benchmark)", "command": "benchmarks/speed.py"})
+        from export.to_onnx import load_checkpoint
 
+        return tuple(load_checkpoint(path, stage)[0]
+                     for path, stage in ((args.checkpoint_stage1, "stage1"), (args.checkpoint_stage2, "stage2")))
+    from export.nets.from_onnx import nets_from_onnx
 
-def export_temp_models(out: Path, stage1, stage2, provenance, reference: Path) -> Path:
-    """Export the nets to ``out`` with the reference folder's runtime constants and mean sizes."""
-    from export.to_onnx import export_models
-
-    m = load_manifest(reference)
-    export_models(out, stage1, stage2, patch_size=m.patch_size, num_points=m.num_points,
-                  mean_sizes={c.name: list(c.mean_size) for c in m.categories}, provenance=provenance,
-                  crop_scale=m.crop_scale, min_crop_px=m.min_crop_px, rgb_mean=m.rgb_mean, rgb_std=m.rgb_std,
-                  depth_norm=m.raw["depth_norm"])
-    return out
+    return nets_from_onnx(folder)
 
 
 def check_parity(onnx_est, torch_est, frame: BenchFrame) -> float:
@@ -238,9 +233,41 @@ def check_parity(onnx_est, torch_est, frame: BenchFrame) -> float:
     diff = max(float(np.max(np.abs(np.concatenate([x.t - y.t, (x.R - y.R).ravel(), x.size - y.size]))))
                for x, y in zip(a.instances, b.instances, strict=True))
     if diff > PARITY_ATOL:
-        raise SystemExit(f"error: torch and ONNX disagree by {diff:.2g} on the first frame: the checkpoints are "
-                         f"not the weights of {onnx_est.model_dir}")
+        raise SystemExit(f"error: torch and ONNX disagree by {diff:.2g} on the first frame: the torch weights are "
+                         f"not those of {onnx_est.model_dir}")
     return diff
+
+
+def int8_folder(folder: Path, tmp: Path, threads: int) -> Path:
+    """``folder`` if it has a ``stage1_int8`` graph, else a copy with one quantised on the example scene."""
+    if load_manifest(folder).stage1_int8 is not None:
+        return folder
+    from export.quantize import add_int8_graph, calibration_feeds
+
+    out = tmp / "models-int8"
+    shutil.copytree(folder, out)
+    feeds = calibration_feeds(EXAMPLE, out, INT8_PATCHES, threads=threads)
+    add_int8_graph(out, feeds, {"data": "examples/synthetic_scene", "patches": INT8_PATCHES,
+                                "command": "benchmarks/speed.py"})
+    return out
+
+
+def build_pipelines(names: Sequence[str], folder: Path, folder8: Path | None, threads: int, nets) -> dict:
+    """name -> Estimator (the torch ones share the onnxruntime fp32 Estimator's numpy code)."""
+    from transnet_infer.estimator import Estimator
+
+    out = {}
+    base = Estimator(folder, threads=threads)
+    for name in names:
+        backend, precision = name.split("-")
+        if backend == "torch":
+            out[name] = torch_estimator(base, *nets, bf16=precision == "bf16")
+        elif name == REFERENCE:
+            out[name] = base
+        else:
+            out[name] = Estimator(folder8 if precision == "int8" else folder, threads=threads, backend=backend,
+                                  precision=precision)
+    return out
 
 
 def pin_malloc() -> dict[str, int]:
@@ -253,6 +280,21 @@ def pin_malloc() -> dict[str, int]:
         if libc.mallopt(number, value) != 1:
             raise SystemExit(f"error: mallopt({param}, {value}) was refused")
     return {param: value for param, (_, value) in PINNED_MALLOC.items()}
+
+
+@contextlib.contextmanager
+def competing_process(on: bool):
+    """One process spinning on a core for the duration (``busy``), or nothing (``idle``)."""
+    if not on:
+        yield None
+        return
+    proc = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.5)  # let it reach the run queue before the first timed call
+        yield proc.pid
+    finally:
+        proc.kill()
+        proc.wait()
 
 
 # ---------------------------------------------------------------- timing the pipelines
@@ -397,14 +439,90 @@ def matmul_rate_numpy(n: int, runs: int = 5) -> float:
     return n**3 / min(times) / 1e9
 
 
+def _matmul_graph(n: int, int8: bool) -> bytes:
+    """ONNX graph of one (n x n) @ (n x n) float product; with ``int8`` both operands pass through
+    Quantize/DequantizeLinear (int8, symmetric), the QDQ form OpenVINO runs as an int8 product."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(0)
+    b = rng.standard_normal((n, n), dtype=np.float32)
+    scale = np.float32(np.abs(b).max() / 127)
+    if int8:
+        q = np.clip(np.round(b / scale), -127, 127).astype(np.int8)
+        inits = [numpy_helper.from_array(q, "Bq"), numpy_helper.from_array(np.array(scale), "s"),
+                 numpy_helper.from_array(np.array(0, np.int8), "z")]
+        nodes = [helper.make_node("QuantizeLinear", ["A", "s", "z"], ["Aq"]),
+                 helper.make_node("DequantizeLinear", ["Aq", "s", "z"], ["Ad"]),
+                 helper.make_node("DequantizeLinear", ["Bq", "s", "z"], ["Bd"]),
+                 helper.make_node("MatMul", ["Ad", "Bd"], ["C"])]
+    else:
+        inits, nodes = [numpy_helper.from_array(b, "B")], [helper.make_node("MatMul", ["A", "B"], ["C"])]
+    graph = helper.make_graph(nodes, "peak", [helper.make_tensor_value_info("A", TensorProto.FLOAT, [n, n])],
+                              [helper.make_tensor_value_info("C", TensorProto.FLOAT, [n, n])], initializer=inits)
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]).SerializeToString()
+
+
+def _best_rate(n: int, call: Callable[[], object], runs: int) -> float:
+    call()
+    times = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - t)
+    return n**3 / min(times) / 1e9
+
+
+def matmul_rate_openvino(n: int, threads: int, compute: str, int8: bool = False, runs: int = 5) -> float:
+    """GMAC/s OpenVINO's CPU plugin reaches on one (n x n) product: fp32 or bf16 compute, or int8 (QDQ)."""
+    import openvino as ov
+
+    core = ov.Core()
+    config = {"INFERENCE_PRECISION_HINT": {"fp32": "f32", "bf16": "bf16"}[compute],
+              "INFERENCE_NUM_THREADS": threads, "NUM_STREAMS": "1"}
+    compiled = core.compile_model(core.read_model(model=_matmul_graph(n, int8)), "CPU", config)
+    req = compiled.create_infer_request()
+    a = np.random.default_rng(1).standard_normal((n, n), dtype=np.float32)
+    return _best_rate(n, lambda: req.infer({0: a}), runs)
+
+
+def matmul_rate_torch_bf16(n: int, threads: int, runs: int = 5) -> float:
+    """GMAC/s torch reaches on one bfloat16 (n x n) product (oneDNN; AMX where the CPU has it)."""
+    import torch
+
+    torch.set_num_threads(threads)
+    a, b = (torch.randn(n, n, dtype=torch.bfloat16) for _ in range(2))
+    return _best_rate(n, lambda: a @ b, runs)
+
+
+def peak_rates(threads: int, openvino: bool, torch: bool) -> dict[str, dict[str, float]]:
+    """Matrix-product rates per precision and source; each precision's limit is its best source."""
+    rates = {"fp32": {"onnxruntime": matmul_rate_onnx(PEAK_N, threads), "numpy": matmul_rate_numpy(PEAK_N)},
+             "bf16": {}, "int8": {"onnxruntime MatMulInteger": matmul_rate_onnx(PEAK_N, threads, int8=True)}}
+    if openvino:
+        rates["fp32"]["openvino"] = matmul_rate_openvino(PEAK_N, threads, "fp32")
+        rates["bf16"]["openvino"] = matmul_rate_openvino(PEAK_N, threads, "bf16")
+        rates["int8"]["openvino QDQ"] = matmul_rate_openvino(PEAK_N, threads, "bf16", int8=True)
+    if torch:
+        rates["bf16"]["torch"] = matmul_rate_torch_bf16(PEAK_N, threads)
+    return rates
+
+
+def limits(rates: Mapping[str, Mapping[str, float]]) -> dict[str, float]:
+    """The machine's matrix-product limit per precision: the best rate measured for it."""
+    return {p: max(r.values()) for p, r in rates.items() if r}
+
+
 # ---------------------------------------------------------------- startup, batch, soak
 
 
 def import_times(runs: int = 5) -> dict[str, dict[str, float]]:
-    """``import transnet_infer`` and ``from transnet_infer import Estimator`` in fresh interpreters (s)."""
+    """``import transnet_infer``, ``transnet_infer.estimator`` and ``openvino`` in fresh interpreters (s)."""
     out = {}
     for label, stmt in (("import transnet_infer", "import transnet_infer"),
-                        ("import transnet_infer.estimator", "import transnet_infer.estimator")):
+                        ("import transnet_infer.estimator", "import transnet_infer.estimator"),
+                        ("import openvino", "import openvino")):
+        if label == "import openvino" and importlib.util.find_spec("openvino") is None:
+            continue
         code = f"import time; t = time.perf_counter(); {stmt}; print(time.perf_counter() - t)"
         values = [float(subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True, capture_output=True,
                                        text=True).stdout) for _ in range(runs)]
@@ -441,14 +559,15 @@ def predict_configs(threads: int) -> list[tuple[int, int]]:
     return list(dict.fromkeys(configs))
 
 
-def predict_rates(models: Path, precision: str, scenes: int, configs: Sequence[tuple[int, int]],
+def predict_rates(models: Path, pipeline: str, scenes: int, configs: Sequence[tuple[int, int]],
                   tmp: Path) -> dict[str, dict[str, float]]:
     """``transnet-infer predict`` frames/s for each (workers, threads): its own summary and the wall clock."""
     root = batch_root(tmp / "batch", scenes)
     out = {}
     for w, t in configs:
         cmd = [sys.executable, "-m", "transnet_infer.cli", "predict", str(root), "-o", str(tmp / f"out{w}x{t}"),
-               "--models", str(models), "--precision", precision, "--workers", str(w), "--threads", str(t),
+               "--models", str(models), "--backend", pipeline.split("-")[0], "--precision",
+               pipeline.split("-")[1], "--workers", str(w), "--threads", str(t),
                "--overwrite", "--no-progress"]
         start = time.perf_counter()
         proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
@@ -463,18 +582,19 @@ def predict_rates(models: Path, precision: str, scenes: int, configs: Sequence[t
     return out
 
 
-def soak(models: str, precision: str, threads: int | None, frames: int) -> dict:
+def soak(models: str, pipeline: str, threads: int | None, frames: int) -> dict:
     """RSS over ``frames`` consecutive estimates with 1..6 instances, in this (torch-free) process."""
     from transnet_infer.estimator import Estimator
 
-    est = Estimator(models, threads=threads, precision=precision)
+    backend, precision = pipeline.split("-")
+    est = Estimator(models, threads=threads, backend=backend, precision=precision)
     by_count = bench_frames(range(1, 7))
     rss = []
     for i in range(frames):
         f = by_count[1 + i % len(by_count)]
         est.estimate(f.rgb, f.depth, f.K, f.label, f.categories)
         rss.append(rss_mib())
-    # Warm-up: onnxruntime's arena grows until it has seen the largest batch, so at least two
+    # Warm-up: the backends' arenas grow until they have seen the largest batch, so at least two
     # cycles of every instance count, and a tenth of the run.
     warm = min(frames, max(2 * len(by_count), frames // 10))
     base = rss[warm - 1]
@@ -483,10 +603,10 @@ def soak(models: str, precision: str, threads: int | None, frames: int) -> dict:
             "rss_every_100": rss[::100]}
 
 
-def soak_in_child(models: Path, precision: str, threads: int | None, frames: int) -> dict:
+def soak_in_child(models: Path, pipeline: str, threads: int | None, frames: int) -> dict:
     """:func:`soak` in a fresh interpreter that never imports torch."""
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--soak-child", "--no-torch", "--models", str(models),
-           "--precision", precision, "--memory-frames", str(frames)]
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--soak-child", pipeline, "--models", str(models),
+           "--memory-frames", str(frames)]
     if threads is not None:
         cmd += ["--threads", str(threads)]
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
@@ -499,85 +619,117 @@ def soak_in_child(models: Path, precision: str, threads: int | None, frames: int
 
 
 def machine() -> dict[str, object]:
-    """CPU model, cores, load and library versions."""
+    """CPU model and matrix-engine flags, cores, load and library versions."""
     import cv2
     import onnxruntime
+
+    from transnet_infer.backends import cpu_flags
 
     cpu = "unknown"
     with contextlib.suppress(OSError), open("/proc/cpuinfo") as f:
         cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
-    info = {"cpu": cpu, "cores_usable": len(os.sched_getaffinity(0)), "cores_total": os.cpu_count(),
+    flags = cpu_flags()
+    info = {"cpu": cpu, "cpu_flags": None if flags is None else [f for f, on in flags.items() if on],
+            "cores_usable": len(os.sched_getaffinity(0)), "cores_total": os.cpu_count(),
             "load_average": os.getloadavg(), "python": platform.python_version(), "numpy": np.__version__,
             "onnxruntime": onnxruntime.__version__, "opencv": cv2.__version__, "platform": platform.platform()}
-    # The installed version, read without importing torch (which would add to the measured RSS).
-    with contextlib.suppress(importlib.metadata.PackageNotFoundError):
-        info["torch"] = importlib.metadata.version("torch")
+    # Installed versions, read without importing (torch would add to the measured RSS).
+    for dist in ("torch", "openvino"):
+        with contextlib.suppress(importlib.metadata.PackageNotFoundError):
+            info[dist] = importlib.metadata.version(dist)
     return info
+
+
+def _med(res: Mapping, part: str) -> float:
+    return res["parts"][part]["median"]
+
+
+def ratios(frames: Mapping) -> dict[str, dict]:
+    """Per instance count: each pipeline's median total against onnxruntime fp32 (> 1 = faster), and
+    OpenVINO bf16 against torch eager bf16."""
+    out: dict[str, dict] = {"speedup_over_onnxruntime_fp32": {}, "openvino_bf16_over_torch_bf16": {}}
+    for n, per in frames.items():
+        if REFERENCE in per:
+            ref = _med(per[REFERENCE], "total")
+            out["speedup_over_onnxruntime_fp32"][n] = {k: ref / _med(v, "total") for k, v in per.items()}
+        if "openvino-bf16" in per and "torch-bf16" in per:
+            out["openvino_bf16_over_torch_bf16"][n] = _med(per["torch-bf16"], "total") / _med(per["openvino-bf16"],
+                                                                                          "total")
+    return out
+
+
+def achieved(frames: Mapping, macs: Mapping[str, int], limit: Mapping[str, float], stage_precisions: Mapping) -> dict:
+    """Each pipeline's GMAC/s per stage over its median part time, as a fraction of the machine's
+    matrix-product limit at the precision that stage computes in."""
+    out: dict = {}
+    for n, per in frames.items():
+        out[n] = {}
+        for name, res in per.items():
+            out[n][name] = {}
+            for stage in ("stage1", "stage2"):
+                precision = stage_precisions[name][stage]
+                gmac = macs[stage] * n / 1e9
+                seconds = _med(res, stage)
+                rate = gmac / seconds
+                out[n][name][stage] = {"gmac": gmac, "seconds": seconds, "gmac_s": rate, "precision": precision,
+                                       "fraction_of_limit": rate / limit[precision] if precision in limit else None}
+    return out
 
 
 def _ms(s: Mapping[str, float]) -> str:
     ms = {k: 1e3 * v for k, v in s.items() if k != "n"}
-    return f"{ms['median']:8.1f} [{ms['q1']:.1f}-{ms['q3']:.1f}] ({ms['min']:.1f}-{ms['max']:.1f})"
+    return f"{ms['median']:.1f} [{ms['q1']:.1f}-{ms['q3']:.1f}]"
 
 
 def report(r: Mapping) -> str:
-    """The printed tables."""
-    lines = [f"machine: {r['machine']}", f"models: {r['models']} precision {r['precision']}, threads {r['threads']}, "
-             f"repeats {r['repeats']}", f"malloc thresholds: {r['pinned_malloc'] or 'glibc defaults'}", "",
-             "time per call, ms: median [quartiles] (min-max)"]
-    for n, per in r["frames"].items():
-        for name, res in per.items():
-            lines.append(f"{n} instance(s), {name}:")
-            lines += [f"  {p:<9}{_ms(res['parts'][p])}" for p in PARTS]
-            lines.append(f"  peak RSS {res['peak_rss_mib']:.0f} MiB "
-                         f"({round(res['peak_rss_per_call_mib']):+d} MiB within a call)")
-        if "torch_over_onnx" in r:
-            lines.append(f"  torch / onnx, median total: {r['torch_over_onnx'][n]:.2f}")
-        if "torch_over_onnx_fp32" in r:
-            lines.append(f"  torch / onnx-fp32, median total: {r['torch_over_onnx_fp32'][n]:.2f}")
-        if "int8_stage1_speedup" in r:
-            lines.append(f"  stage 1 onnx-fp32 / onnx int8, medians: {r['int8_stage1_speedup'][n]:.2f}")
-    peak = r["peak_gmac_s"]
-    lines += ["", "rate on a 2048 x 2048 matrix product, GMAC/s: "
-              + ", ".join(f"{k} {v:.1f}" for k, v in peak.items())]
-    lines.append("stage cost and achieved rate (ONNX pipeline, part time includes its numpy pre/post-processing):")
-    for n, stages in r["achieved"].items():
-        for stage, a in stages.items():
-            lines.append(f"  {n} inst. {stage}: {a['gmac']:.2f} GMAC in {1e3 * a['seconds']:.1f} ms = "
-                         f"{a['gmac_s']:.1f} GMAC/s = {100 * a['fraction_of_peak']:.0f} % of {a['peak']}")
+    """The printed tables (markdown, as docs/PERFORMANCE.md quotes them)."""
+    lines = [f"machine: {r['machine']}", f"models: {r['models']}, threads {r['threads']}, repeats {r['repeats']}, "
+             f"malloc thresholds: {r['pinned_malloc'] or 'glibc defaults'}"]
+    if "parity_max_abs" in r:
+        lines.append(f"torch (weights from the graphs) against onnxruntime fp32: largest difference "
+                     f"{r['parity_max_abs']:.2g} in t, R, size")
+    for cond, frames in r["frames"].items():
+        lines += ["", f"### {cond}: ms, median [quartiles] of {r['repeats']} calls", "",
+                  "| instances | pipeline | crop | stage 1 | points | stage 2 | rotation | total | outside graphs "
+                  "| x onnxruntime fp32 |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        rat = r["ratios"][cond]["speedup_over_onnxruntime_fp32"]
+        for n, per in frames.items():
+            for name, res in per.items():
+                total = _med(res, "total")
+                outside = (total - _med(res, "stage1") - _med(res, "stage2")) / total
+                cells = [f"{1e3 * _med(res, p):.1f}" for p in PARTS[:-1]]
+                lines.append(f"| {n} | {name} | " + " | ".join(cells) + f" | {_ms(res['parts']['total'])} | "
+                             f"{100 * outside:.1f} % | {rat.get(n, {}).get(name, float('nan')):.2f} |")
+        for n, v in r["ratios"][cond]["openvino_bf16_over_torch_bf16"].items():
+            lines.append(f"openvino-bf16 against torch-bf16 at {n} instance(s): {v:.2f}x")
+    if "busy_over_idle" in r:
+        lines += ["", "busy / idle, median total:", ""]
+        for n, per in r["busy_over_idle"].items():
+            lines.append(f"  {n} instance(s): " + ", ".join(f"{k} {v:.2f}" for k, v in per.items()))
+    lines += ["", f"matrix-product rate on {PEAK_N} x {PEAK_N}, GMAC/s (limit = best):"]
+    for precision, rates in r["peak_gmac_s"].items():
+        lines.append(f"  {precision}: " + ", ".join(f"{k} {v:.1f}" for k, v in rates.items())
+                     + (f" -> limit {r['limit_gmac_s'][precision]:.1f}" if precision in r["limit_gmac_s"] else ""))
+    lines += ["", "stage rate against the limit of its precision (idle; part time includes its numpy work):", "",
+              "| instances | pipeline | stage 1 | stage 2 |", "|---|---|---|---|"]
+    for n, per in r["achieved"].items():
+        for name, st in per.items():
+            cells = [f"{a['gmac_s']:.0f} GMAC/s = {100 * a['fraction_of_limit']:.0f} % of {a['precision']}"
+                     if a["fraction_of_limit"] is not None else f"{a['gmac_s']:.0f} GMAC/s" for a in st.values()]
+            lines.append(f"| {n} | {name} | " + " | ".join(cells) + " |")
     if "import_s" in r:
         lines.append("")
         lines += [f"{k}: {_ms(v)} ms (fresh interpreter)" for k, v in r["import_s"].items()]
-        lines.append(f"Estimator(): {_ms(r['construct_s'])} ms")
-    rates = r.get("predict", {})
-    for b in rates.values():
-        lines.append(f"predict --workers {b['workers']} --threads {b['threads']}: {b['frames_per_s']:.2f} frames/s "
-                     f"({b['frames']} frames; {b['frames_per_s_with_startup']:.2f} with process start-up)")
-    if "1x1" in rates and any(b["workers"] == 2 for b in rates.values()):
-        two = next(b for b in rates.values() if b["workers"] == 2)
-        lines.append(f"  2 workers / 1 worker at 1 thread: {two['frames_per_s'] / rates['1x1']['frames_per_s']:.2f}")
-    if "memory" in r:
-        m = r["memory"]
-        lines.append(f"memory over {m['frames']} frames (no torch): {m['rss_after_warmup_mib']:.0f} MiB after "
-                     f"{m['warmup_frames']} frames, {m['rss_end_mib']:.0f} MiB at the end "
+        lines += [f"Estimator() {k}: {_ms(v)} ms (warm process)" for k, v in r["construct_s"].items()]
+    for pipeline, rates in r.get("predict", {}).items():
+        for b in rates.values():
+            lines.append(f"predict {pipeline} --workers {b['workers']} --threads {b['threads']}: "
+                         f"{b['frames_per_s']:.2f} frames/s ({b['frames']} frames)")
+    for pipeline, m in r.get("memory", {}).items():
+        lines.append(f"memory {pipeline} over {m['frames']} frames (no torch): {m['rss_after_warmup_mib']:.0f} MiB "
+                     f"after {m['warmup_frames']} frames, {m['rss_end_mib']:.0f} MiB at the end "
                      f"({m['growth_after_warmup_percent']:+.1f} %), max {m['rss_max_mib']:.0f} MiB")
     return "\n".join(lines)
-
-
-def achieved(frames_result: Mapping, macs: Mapping[str, int], peak: Mapping[str, float], precision: str) -> dict:
-    """Each stage's GMAC/s over its median part time, as a fraction of the matching peak rate."""
-    key = "onnxruntime int8" if precision == "int8" else "onnxruntime fp32"
-    out = {}
-    for n, per in frames_result.items():
-        onnx_res = per["onnx"]["parts"]
-        out[n] = {}
-        for stage in ("stage1", "stage2"):
-            gmac = macs[stage] * n / 1e9
-            seconds = onnx_res[stage]["median"]
-            peak_key = key if stage == "stage1" else "onnxruntime fp32"
-            out[n][stage] = {"gmac": gmac, "seconds": seconds, "gmac_s": gmac / seconds, "peak": peak_key,
-                             "fraction_of_peak": gmac / seconds / peak[peak_key]}
-    return out
 
 
 # ---------------------------------------------------------------- main
@@ -586,104 +738,98 @@ def achieved(frames_result: Mapping, macs: Mapping[str, int], peak: Mapping[str,
 def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--repeats", type=int, default=20, help="timed calls per frame and pipeline (default 20)")
-    p.add_argument("--threads", type=int, help="threads of onnxruntime and torch (default: the usable cores)")
-    p.add_argument("--models", type=Path, help="model folder of the ONNX pipeline (default: the torch nets, exported)")
-    p.add_argument("--precision", choices=("fp32", "int8"), default="fp32")
-    p.add_argument("--checkpoint-stage1", type=Path)
+    p.add_argument("--threads", type=int, help="threads of every backend and of torch (default: the usable cores)")
+    p.add_argument("--models", type=Path, help="model folder (default: the shipped models)")
+    p.add_argument("--pipelines", default=",".join(PIPELINES), help=f"comma-separated, of {', '.join(PIPELINES)}")
+    p.add_argument("--conditions", default=",".join(CONDITIONS), help="idle, busy (one competing busy process)")
+    p.add_argument("--checkpoint-stage1", type=Path, help="torch weights from checkpoints instead of the graphs")
     p.add_argument("--checkpoint-stage2", type=Path)
-    p.add_argument("--seed", type=int, default=0, help="initialisation seed of the nets without checkpoints")
-    p.add_argument("--no-torch", action="store_true", help="skip the torch pipeline")
     p.add_argument("--pin-malloc", action="store_true",
                    help="fix glibc malloc's mmap/trim thresholds first (steadier torch timings; see above)")
     p.add_argument("--skip", default="", help="comma-separated parts to skip: startup, predict")
     p.add_argument("--predict-scenes", type=int, default=4, help="example scenes (3 frames each) for predict")
     p.add_argument("--memory-frames", type=int, default=0, help="also measure RSS over this many frames (e.g. 1000)")
     p.add_argument("--json", type=Path, help="also write every number (and the raw samples) here")
-    p.add_argument("--soak-child", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--soak-child", metavar="PIPELINE", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if (args.checkpoint_stage1 is None) != (args.checkpoint_stage2 is None):
         p.error("give both --checkpoint-stage1 and --checkpoint-stage2, or neither")
-    if args.models is not None and args.checkpoint_stage1 is None and not args.no_torch:
-        p.error("--models without checkpoints: the torch pipeline needs the weights of those graphs "
-                "(give --checkpoint-stage1/2, or --no-torch)")
+    args.pipelines = [x.strip() for x in args.pipelines.split(",") if x.strip()]
+    args.conditions = [x.strip() for x in args.conditions.split(",") if x.strip()]
+    if unknown := [x for x in args.pipelines if x not in PIPELINES]:
+        p.error(f"--pipelines: unknown {unknown}")
+    if REFERENCE not in args.pipelines:
+        args.pipelines.insert(0, REFERENCE)  # every ratio is against it
+    if unknown := [x for x in args.conditions if x not in CONDITIONS]:
+        p.error(f"--conditions: unknown {unknown}")
     if args.repeats < 1:
         p.error("--repeats must be >= 1")
     return args
 
 
-def _model_folder(args: argparse.Namespace, tmp: Path) -> tuple[Path, object, object]:
-    """(ONNX model folder, torch stage 1, torch stage 2); the nets are None with --no-torch and --models."""
-    from transnet_infer.models import default_model_dir
-
-    if args.models is not None and args.no_torch:
-        return args.models, None, None
-    s1, s2, provenance = torch_nets(args)
-    if args.models is not None:
-        return args.models, s1, s2
-    folder = export_temp_models(tmp / "models", s1, s2, provenance, default_model_dir())
-    if args.precision == "int8":
-        from export.quantize import add_int8_graph, calibration_feeds
-
-        feeds = calibration_feeds(EXAMPLE, folder, INT8_PATCHES, threads=args.threads)
-        add_int8_graph(folder, feeds, {"data": str(EXAMPLE), "patches": INT8_PATCHES, "command": "benchmarks/speed.py"})
-    return folder, s1, s2
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parse_args(argv)
+    from transnet_infer.models import default_model_dir
+
+    folder = args.models if args.models is not None else default_model_dir()
     if args.soak_child:
-        print(json.dumps(soak(str(args.models), args.precision, args.threads, args.memory_frames)))
+        print(json.dumps(soak(str(folder), args.soak_child, args.threads, args.memory_frames)))
         return 0
     malloc = pin_malloc() if args.pin_malloc else None
     from transnet_infer.estimator import Estimator
 
     threads = args.threads or len(os.sched_getaffinity(0))
     skip = {s.strip() for s in args.skip.split(",") if s.strip()}
+    names = args.pipelines
     tmp = Path(tempfile.mkdtemp(prefix="transnet-speed-"))
     try:
-        folder, s1, s2 = _model_folder(args, tmp)
-        onnx_est = Estimator(folder, threads=threads, precision=args.precision)
-        pipelines = {"onnx": onnx_est}
-        frames = bench_frames()
-        result = {"machine": machine(), "models": str(folder), "precision": args.precision, "threads": threads,
-                  "repeats": args.repeats, "pinned_malloc": malloc}
-        if s1 is not None:
+        folder8 = int8_folder(folder, tmp, threads) if any(n.endswith("int8") for n in names) else None
+        nets = None
+        if any(n.startswith("torch") for n in names):
             import torch
 
             torch.set_num_threads(threads)
-            pipelines["torch"] = torch_estimator(onnx_est, s1, s2)
-            if args.precision == "fp32":
-                result["parity_max_abs"] = check_parity(onnx_est, pipelines["torch"], frames[max(frames)])
-        if args.precision == "int8":
-            # The keep-or-drop criterion is int8 against fp32 stage 1: measured alternating, in this run.
-            pipelines["onnx-fp32"] = Estimator(folder, threads=threads)
-        result["frames"] = time_frames(pipelines, frames, args.repeats)
-        if "onnx-fp32" in pipelines:
-            result["int8_stage1_speedup"] = {
-                n: per["onnx-fp32"]["parts"]["stage1"]["median"] / per["onnx"]["parts"]["stage1"]["median"]
-                for n, per in result["frames"].items()
-            }
-        for reference, key in (("onnx", "torch_over_onnx"), ("onnx-fp32", "torch_over_onnx_fp32")):
-            if "torch" in pipelines and reference in pipelines:
-                result[key] = {
-                    n: per["torch"]["parts"]["total"]["median"] / per[reference]["parts"]["total"]["median"]
-                    for n, per in result["frames"].items()
-                }
+            nets = torch_nets(args, folder)
+        pipelines = build_pipelines(names, folder, folder8, threads, nets)
+        frames = bench_frames()
+        result = {"machine": machine(), "models": str(folder), "threads": threads, "repeats": args.repeats,
+                  "pinned_malloc": malloc, "pipelines": {k: v.stages for k, v in pipelines.items()}}
+        if nets is not None:
+            result["parity_max_abs"] = check_parity(pipelines[REFERENCE], torch_estimator(pipelines[REFERENCE], *nets),
+                                                    frames[max(frames)])
+        result["frames"] = {}
+        for cond in args.conditions:
+            with competing_process(cond == "busy"):
+                result["frames"][cond] = time_frames(pipelines, frames, args.repeats)
+        result["ratios"] = {cond: ratios(f) for cond, f in result["frames"].items()}
+        if {"idle", "busy"} <= set(result["frames"]):
+            idle, busy = result["frames"]["idle"], result["frames"]["busy"]
+            result["busy_over_idle"] = {n: {k: _med(busy[n][k], "total") / _med(idle[n][k], "total") for k in idle[n]}
+                                        for n in idle}
         macs = stage_macs(Path(folder))
         result["macs_per_instance"] = macs
-        result["peak_gmac_s"] = {"onnxruntime fp32": matmul_rate_onnx(PEAK_N, threads),
-                                 "onnxruntime int8": matmul_rate_onnx(PEAK_N, threads, int8=True),
-                                 "numpy fp32": matmul_rate_numpy(PEAK_N)}
-        result["achieved"] = achieved(result["frames"], macs, result["peak_gmac_s"], args.precision)
+        result["peak_gmac_s"] = peak_rates(threads, any(n.startswith("openvino") for n in names), nets is not None)
+        result["limit_gmac_s"] = limits(result["peak_gmac_s"])
+        first = result["frames"][args.conditions[0]]
+        precisions = {k: {s: v["precision"] for s, v in st.items()} for k, st in result["pipelines"].items()}
+        result["achieved"] = achieved(first, macs, result["limit_gmac_s"], precisions)
         if "startup" not in skip:
             result["import_s"] = import_times()
-            result["construct_s"] = construct_times(
-                lambda: Estimator(folder, threads=threads, precision=args.precision))
+            result["construct_s"] = {}
+            for name in names:
+                if name.startswith("torch"):
+                    continue
+                backend, precision = name.split("-")
+                models = folder8 if precision == "int8" else folder
+                result["construct_s"][name] = construct_times(
+                    lambda m=models, b=backend, p=precision: Estimator(m, threads=threads, backend=b, precision=p))
         if "predict" not in skip:
-            result["predict"] = predict_rates(Path(folder), args.precision, args.predict_scenes,
-                                              predict_configs(threads), tmp)
+            result["predict"] = {name: predict_rates(Path(folder), name, args.predict_scenes,
+                                                     predict_configs(threads), tmp / name)
+                                 for name in (REFERENCE, "openvino-bf16") if name in names}
         if args.memory_frames > 0:
-            result["memory"] = soak_in_child(Path(folder), args.precision, threads, args.memory_frames)
+            result["memory"] = {name: soak_in_child(Path(folder), name, threads, args.memory_frames)
+                                for name in (REFERENCE, "openvino-bf16") if name in names}
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     print(report(result))
