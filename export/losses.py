@@ -198,7 +198,7 @@ def stage2_loss(
       (target detached: the confidence learns to predict the error, not to move the axis).
     - ``r_a``: ``|x_hat . z_hat|`` on the predicted axes (they should be orthogonal).
 
-    Symmetry (SPEC 2): axial instances have no defined x axis, so ``r_x``, ``con_x`` and ``r_a``
+    Symmetry (docs/SPEC.md §2.4): axial instances have no defined x axis, so ``r_x``, ``con_x`` and ``r_a``
     skip them (``r_a`` only constrains x, and at inference their x is ignored: c_x = 0).
     two_fold instances take, for their x terms, the ground truth x or -x (the rotation by pi
     about z), whichever gives the smaller ``weights['r_x'] * r_x + weights['con_x'] * con_x``.

@@ -1,7 +1,7 @@
-"""The category table of SPEC section 2: ids, names, symmetries, and object-name parsing.
+"""The category table of docs/SPEC.md §2.1: ids, names, symmetries, and object-name parsing.
 
 Mean sizes are not here: they are measured on training meshes and travel with the models
-(the manifest). This module is the one place in code that holds SPEC's table.
+(the manifest). This module is the one place in code that holds that table.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ SYMMETRIES = ("none", "axial", "two_fold")
 
 @dataclass(frozen=True)
 class CategoryInfo:
-    """One row of SPEC's category table."""
+    """One row of the category table (docs/SPEC.md §2.1)."""
 
     id: int
     name: str

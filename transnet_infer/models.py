@@ -36,7 +36,7 @@ GRAPH_ENTRIES = (*STAGES, INT8_ENTRY)
 
 @dataclass(frozen=True)
 class Category:
-    """A category as the models know it: SPEC's row plus the size prior measured on training meshes."""
+    """A category as the models know it: its row of docs/SPEC.md §2.1 and the size prior of its meshes."""
 
     id: int
     name: str
@@ -214,7 +214,7 @@ def _parse_category(c: Any, source: object, i: int) -> Category:
     if symmetry not in SYMMETRIES:
         raise get._bad("symmetry", f"one of {SYMMETRIES}")
     spec = BY_ID.get(cid)
-    # The category table is SPEC's contract: a model that renames or re-symmetrises a category is
+    # The category table is a contract (docs/SPEC.md §2.1, §6.2): a model that renames or re-symmetrises a category is
     # trained for a different task and would be silently wrong here.
     if spec is None or spec.name != name or spec.symmetry != symmetry:
         raise ModelError(

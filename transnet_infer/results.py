@@ -1,4 +1,4 @@
-"""Frozen result records of an estimate, and their JSON form (SPEC section 4)."""
+"""Frozen result records of an estimate, and their JSON form (docs/SPEC.md §4.2, §4.3)."""
 
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ class InstanceEstimate:
     object_id : int
         The instance's label value in the input label image, or its index in a mask stack.
     category : str
-        Category name (SPEC section 2).
+        Category name (docs/SPEC.md §2.1).
     R : (3, 3) ndarray
         Object-to-camera rotation; columns are the object's x, y, z axes in camera coordinates.
     t : (3,) ndarray
@@ -80,7 +80,7 @@ class InstanceEstimate:
         )
 
     def to_dict(self) -> dict[str, Any]:
-        """The SPEC section 4 object entry, plus the axis confidences."""
+        """The docs/SPEC.md §4.3 object entry, plus the axis confidences."""
         return {
             "object_id": self.object_id,
             "category": self.category,
@@ -124,7 +124,7 @@ class FrameEstimate:
     timings: Mapping[str, float] = field(default_factory=dict, compare=False)
 
     def to_dict(self, frame: str | None = None) -> dict[str, Any]:
-        """One line of ``predictions.jsonl`` (SPEC section 4)."""
+        """One line of ``predictions.jsonl`` (docs/SPEC.md §4.2)."""
         d: dict[str, Any] = {}
         if frame is not None:
             d["frame"] = frame

@@ -60,7 +60,7 @@ def double_conv(in_ch: int, out_ch: int) -> nn.Sequential:
 class NormalNet(nn.Module):
     """U-Net from normalised RGB (B, 3, P, P) to unit normals (B, 3, P, P).
 
-    Normals are in the camera frame and, by training, point toward the camera (SPEC 1); the net
+    Normals are in the camera frame and, by training, point toward the camera (docs/SPEC.md §1.6); the net
     sees no rays, so the orientation is learned from the ground truth, not enforced.
 
     Parameters

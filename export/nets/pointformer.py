@@ -98,7 +98,7 @@ class PointformerNet(nn.Module):
     decoder_dim : int
         Hidden width of each decoder.
     num_categories : int
-        Length of the one-hot input; SPEC's table has 6.
+        Length of the one-hot input; the category table of docs/SPEC.md §2.1 has 6.
     point_dim : int
         Features per point that reach the transformer: the graph's 10, or more when a wrapper
         derives features of its own from them first (``export.nets.point_inputs``).

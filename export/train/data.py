@@ -171,7 +171,7 @@ class InstanceWindow:
     depth_raw, depth_true_raw : (h, w) uint16
         Raw and true depth, ``DEPTH_UNIT`` metres per unit.
     normals_enc : (h, w, 3) uint8
-        SPEC 1 encoding of the true normals.
+        docs/SPEC.md §1.6 encoding of the true normals.
     mask : (h, w) bool
         The instance's true mask.
     """

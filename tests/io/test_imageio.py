@@ -1,4 +1,4 @@
-"""Image helpers: colour order, depth units, labels, the SPEC 1 normal encoding, bad files."""
+"""Image helpers: colour order, depth units, labels, the docs/SPEC.md §1.6 normal encoding, bad files."""
 
 from __future__ import annotations
 
@@ -137,7 +137,7 @@ def test_normals_round_trip_within_quantisation(vectors):
     n = np.array([vectors], np.float64)
     n /= np.linalg.norm(n, axis=2, keepdims=True)
     encoded = imageio.encode_normals(n)
-    # The SPEC 1 formula, computed independently.
+    # The docs/SPEC.md §1.6 formula, computed independently.
     np.testing.assert_array_equal(encoded, np.rint((n + 1) / 2 * 255).astype(np.uint8))
     decoded = imageio.decode_normals(encoded)
     np.testing.assert_allclose(np.linalg.norm(decoded, axis=2), 1.0, atol=1e-6)

@@ -109,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=_positive_int, metavar="B", help="ray: frames per Ray task (default 4)")
     _estimator_options(p)
 
-    p = commands.add_parser("eval", help="score predictions against a dataset's ground truth (SPEC section 5)",
+    p = commands.add_parser("eval", help="score predictions against a dataset's ground truth (docs/SPEC.md §5)",
                             description="Score OUT/predictions.jsonl against the ground truth of INPUT "
                                         "(ClearPose layout). A ground-truth instance without a prediction fails.")
     p.add_argument("input", type=Path, metavar="INPUT", help="ClearPose-layout root, set or scene")

@@ -22,7 +22,7 @@ from ..geometry import rotation_problem
 EXAMPLE_PACKAGE = "transnet_infer.bundled_example"
 # Bounds of the check, per instance. Translation: the distance of box centres.
 MAX_TRANSLATION_CM = 10.0
-# Rotation (symmetry-aware, SPEC 5): the median over instances must stay below this.
+# Rotation (symmetry-aware, docs/SPEC.md §5.2): the median over instances must stay below this.
 MAX_MEDIAN_ROTATION_DEG = 45.0
 # A proper rotation within float rounding: max |R R^T - I| and |det R - 1|.
 ROTATION_TOLERANCE = 1e-6

@@ -1,4 +1,4 @@
-"""``transnet-infer eval``: the pose report of SPEC section 5 for a predictions file.
+"""``transnet-infer eval``: the pose report of docs/SPEC.md §5.6 for a predictions file.
 
 Ground truth: the annotated instances (of the six categories) of every frame of a
 ClearPose-layout input that have at least one pixel in the frame's label image; an instance

@@ -138,7 +138,7 @@ def box_iou(a: Box, b: Box) -> float:
 
 
 def iou_3d(gt: Box, pred: Box, symmetry: str = "none") -> float:
-    """Exact 3D IoU of SPEC 5: for axial categories the best over ``pred`` turned about its own z
+    """Exact 3D IoU of docs/SPEC.md §5.4: for axial categories the best over ``pred`` turned about its own z
     by k * 18 degrees, k = 0..19; otherwise the plain box IoU."""
     check_symmetry(symmetry)
     if symmetry != "axial":

@@ -21,7 +21,7 @@ def _mask_of(mask: Any, shape: tuple[int, ...], argument: str) -> np.ndarray:
 
 @dataclass(frozen=True)
 class DepthMetrics:
-    """Pooled depth metrics (SPEC 5); NaN fields when no pixel was scored.
+    """Pooled depth metrics (docs/SPEC.md §5.8); NaN fields when no pixel was scored.
 
     rmse_m, mae_m in metres; rel unitless; delta_105, delta_110, delta_125 in percent.
     """
@@ -111,7 +111,7 @@ class DepthAccumulator:
 
 @dataclass(frozen=True)
 class NormalMetrics:
-    """Pooled normal metrics (SPEC 5); angles in radians, ``under_*`` in percent."""
+    """Pooled normal metrics (docs/SPEC.md §5.9); angles in radians, ``under_*`` in percent."""
 
     rmse_rad: float
     mae_rad: float

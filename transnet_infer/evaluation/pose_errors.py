@@ -15,7 +15,7 @@ from ..geometry import rot_z, rotation_problem
 # Orthonormality tolerance of a rotation given to the metrics (float32 poses pass easily).
 _ROTATION_TOL = 1e-3
 
-# Rotation steps of the prediction about its own z axis for axial categories (SPEC 5): k * 18 deg.
+# Rotation steps of the prediction about its own z axis for axial categories (docs/SPEC.md §5.4): k * 18 deg.
 AXIAL_STEPS = 20
 
 
@@ -86,7 +86,7 @@ def _geodesic_deg(R1: np.ndarray, R2: np.ndarray) -> float:
 
 
 def rotation_error_deg(R1: Any, R2: Any, symmetry: str = "none") -> float:
-    """Rotation error in degrees, by symmetry (SPEC 5).
+    """Rotation error in degrees, by symmetry (docs/SPEC.md §5.2).
 
     Parameters
     ----------

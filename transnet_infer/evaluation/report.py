@@ -56,11 +56,11 @@ _CURVE_GRIDS = {"rotation": ROTATION_CURVE_DEG, "translation": TRANSLATION_CURVE
 
 @dataclass(frozen=True)
 class PoseRecord:
-    """One instance's pose and size: a ground-truth or a predicted one (SPEC 4 fields).
+    """One instance's pose and size: a ground-truth or a predicted one (docs/SPEC.md §4.3 fields).
 
     ``frame`` is the frame key (``"<set>/<scene>/<frame id>"``), ``object_id`` the instance's
     label value; (frame, object_id) matches a prediction to its ground truth. ``score`` ranks a
-    prediction for the average precision (SPEC 4.3: 1.0 when none was given); ground truth
+    prediction for the average precision (docs/SPEC.md §4.3: 1.0 when none was given); ground truth
     ignores it.
     """
 
@@ -133,7 +133,7 @@ class AccuracyCurves:
 
 @dataclass(frozen=True)
 class PoseReport:
-    """The pose report of SPEC 5.
+    """The pose report of docs/SPEC.md §5.6.
 
     Attributes
     ----------
@@ -198,7 +198,7 @@ def _as_record(rec: PoseRecord | Mapping[str, Any], argument: str) -> PoseRecord
 
 
 def records_from_predictions(lines: Iterable[Mapping[str, Any]]) -> list[PoseRecord]:
-    """PoseRecords of parsed ``predictions.jsonl`` lines (SPEC 4); failed frames give none."""
+    """PoseRecords of parsed ``predictions.jsonl`` lines (docs/SPEC.md §4.2); failed frames give none."""
     out: list[PoseRecord] = []
     for n, line in enumerate(lines):
         if "frame" not in line:
@@ -323,7 +323,7 @@ def evaluate_poses(
     ground_truth: Iterable[PoseRecord | Mapping[str, Any]],
     predictions: Iterable[PoseRecord | Mapping[str, Any]],
 ) -> PoseReport:
-    """The pose report of SPEC 5.
+    """The pose report of docs/SPEC.md §5.6.
 
     Parameters
     ----------

@@ -48,7 +48,7 @@ _SCENE_CACHE_SIZE = 4
 
 @dataclass(frozen=True, eq=False)
 class Instance:
-    """One annotated object of a frame, in SPEC 1's conventions.
+    """One annotated object of a frame, in the conventions of docs/SPEC.md §1.5.
 
     Attributes
     ----------
@@ -116,7 +116,7 @@ class Frame:
 
 
 def box_centred_translation(R: np.ndarray, t: np.ndarray, centre: np.ndarray) -> np.ndarray:
-    """Translation of a pose re-expressed about the mesh's box centre (SPEC 1).
+    """Translation of a pose re-expressed about the mesh's box centre (docs/SPEC.md §1.5).
 
     Parameters
     ----------

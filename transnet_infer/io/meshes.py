@@ -1,7 +1,7 @@
 """Object meshes of the dataset layout: OBJ vertices and their tight axis-aligned box.
 
-Only vertices are read: the box (its centre re-centres poses, SPEC 1; its extents are the
-object's size) depends on nothing else. Meshes are in metres (SPEC 3).
+Only vertices are read: the box (its centre re-centres poses, docs/SPEC.md §1.5; its extents are the
+object's size) depends on nothing else. Meshes are in metres (docs/SPEC.md §3.2).
 """
 
 from __future__ import annotations
@@ -71,7 +71,7 @@ def vertices_box(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     centre : (3,) float64
         ``(min + max) / 2`` per axis.
     extents : (3,) float64
-        ``max - min`` per axis (full side lengths, SPEC 1's size).
+        ``max - min`` per axis (full side lengths, the size of docs/SPEC.md §1.4).
     """
     vertices = np.asarray(vertices, dtype=np.float64)
     low, high = vertices.min(axis=0), vertices.max(axis=0)

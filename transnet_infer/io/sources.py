@@ -94,7 +94,7 @@ class InputSource:
         return list(self._refs)
 
     def model_box_centre(self, object_id: int) -> np.ndarray | None:
-        """Centre of an object's mesh box in model coordinates (t_model = t_box - R c, SPEC 1.5).
+        """Centre of an object's mesh box in model coordinates (t_model = t_box - R c, docs/SPEC.md §1.5).
 
         None where no mesh is known: a generic folder, or an id that objects.csv does not list.
         DatasetError when the mesh exists in name but cannot be read.
