@@ -7,7 +7,6 @@ which joins it with ``--address`` from a subprocess. The local engine's output i
 
 from __future__ import annotations
 
-import importlib.util
 import io
 import json
 import os
@@ -23,10 +22,8 @@ from pathlib import Path
 import cv2
 import pytest
 
-if importlib.util.find_spec("ray") is None:
-    if os.environ.get("CI"):
-        raise ImportError("tests/test_ray_engine.py needs the 'ray' extra: pip install '.[ray]'")
-    pytest.skip("needs the 'ray' extra", allow_module_level=True)
+# Skipped without Ray; under CI the skip is a failure (tests/conftest.py).
+pytest.importorskip("ray", reason="needs the 'ray' extra: pip install '.[ray]'")
 
 from test_cli import load_jsonl, make_clearpose, without_timings
 

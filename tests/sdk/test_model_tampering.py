@@ -14,13 +14,16 @@ import os
 import shutil
 from pathlib import Path
 
-import onnx
 import pytest
-from backends import BACKENDS
-from modelfolders import copy_models, edit_manifest
 
-from transnet_infer import Estimator, ModelError
-from transnet_infer.models import METADATA_MANIFEST_KEY, METADATA_STAGE_KEY, sha256_file
+pytest.importorskip("onnx", reason="needs the 'export' extra: pip install '.[export]'")
+
+import onnx  # noqa: E402
+from backends import BACKENDS  # noqa: E402
+from modelfolders import copy_models, edit_manifest  # noqa: E402
+
+from transnet_infer import Estimator, ModelError  # noqa: E402
+from transnet_infer.models import METADATA_MANIFEST_KEY, METADATA_STAGE_KEY, sha256_file  # noqa: E402
 
 
 @pytest.fixture()

@@ -12,12 +12,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-pytest.importorskip("mitsuba")
+pytest.importorskip("mitsuba", reason="needs the 'synth' extra: pip install '.[synth]'")
 
 from export.synth import generate as gen  # noqa: E402
 from export.synth import render, scene, sensor, shapes  # noqa: E402
 
-CHECKER = Path("/work/shared/tools/check_clearpose.py")
+# The independent dataset checker lives in shared/ beside the clone (as CI lays it out), not in the repository.
+CHECKER = Path(__file__).resolve().parents[2].parent / "shared" / "tools" / "check_clearpose.py"
 W, H, SPP = 96, 72, 4
 CFG = gen.SynthConfig(seed=3, width=W, height=H, K=tuple(gen.scaled_intrinsics(W, H).ravel()), spp=SPP,
                       frames=2, train_instances=2, test_instances=1)
@@ -354,7 +355,7 @@ def test_reader_round_trip(tiny):
         np.testing.assert_allclose(frame.depth, raw / 1000.0, atol=1e-7)
 
 
-@pytest.mark.skipif(not CHECKER.exists(), reason="shared checker not present")
+@pytest.mark.skipif(not CHECKER.exists(), reason=f"no shared dataset checker at {CHECKER} (<repo>/../shared/tools/)")
 def test_shared_checker_accepts_the_tiny_dataset(tiny):
     out = subprocess.run([sys.executable, str(CHECKER), str(tiny)], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.strip().splitlines()[-1].startswith("OK"), out.stdout

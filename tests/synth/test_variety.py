@@ -12,7 +12,7 @@ import pytest
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-pytest.importorskip("mitsuba")
+pytest.importorskip("mitsuba", reason="needs the 'synth' extra: pip install '.[synth]'")
 
 from export.synth import generate as gen  # noqa: E402
 from export.synth import render, scene, shapes  # noqa: E402

@@ -6,12 +6,16 @@ import hashlib
 import json
 
 import numpy as np
-import onnx
-import onnxruntime as ort
 import pytest
-import torch
 
-from export.nets import (
+pytest.importorskip("torch", reason="needs the 'export' extra: pip install '.[export]'")
+pytest.importorskip("onnx", reason="needs the 'export' extra: pip install '.[export]'")
+
+import onnx  # noqa: E402
+import onnxruntime as ort  # noqa: E402
+import torch  # noqa: E402
+
+from export.nets import (  # noqa: E402
     STAGE1_INPUTS,
     STAGE1_OUTPUTS,
     STAGE2_INPUTS,
@@ -22,9 +26,9 @@ from export.nets import (
     Stage1Net,
     safe_normalize,
 )
-from export.to_onnx import export_models, main, save_checkpoint
-from transnet_infer.categories import CATEGORIES
-from transnet_infer.errors import InputError
+from export.to_onnx import export_models, main, save_checkpoint  # noqa: E402
+from transnet_infer.categories import CATEGORIES  # noqa: E402
+from transnet_infer.errors import InputError  # noqa: E402
 
 P, N = 32, 48
 # Outputs are O(1) (unit vectors, normalised depths): 1e-4 relative, plus 1e-5 absolute for

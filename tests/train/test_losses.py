@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
-from export.losses import (
+pytest.importorskip("torch", reason="needs the 'export' extra: pip install '.[export]'")
+
+import torch  # noqa: E402
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from export.losses import (  # noqa: E402
     CONFIDENCE_ALPHA,
     STAGE2_WEIGHTS,
     Stage2Prediction,
@@ -18,9 +21,9 @@ from export.losses import (
     normals_from_depth,
     stage2_loss,
 )
-from export.nets import DepthNet, NormalNet, PointformerNet, Stage1Net
-from transnet_infer.categories import BY_NAME
-from transnet_infer.errors import InputError
+from export.nets import DepthNet, NormalNet, PointformerNet, Stage1Net  # noqa: E402
+from transnet_infer.categories import BY_NAME  # noqa: E402
+from transnet_infer.errors import InputError  # noqa: E402
 
 T = torch.float64
 

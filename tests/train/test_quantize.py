@@ -11,20 +11,24 @@ import shutil
 from pathlib import Path
 
 import numpy as np
-import onnx
 import pytest
-import torch
 
-from export.nets import DepthNet, NormalNet, PointformerNet, Stage1Net
-from export.quantize import INT8_FILE, add_int8_graph, calibration_feeds, output_head_nodes, stage1_metrics
-from export.to_onnx import export_models, sha256_of
-from transnet_infer.categories import CATEGORIES
-from transnet_infer.cli import main as cli_main
-from transnet_infer.errors import InputError, ModelError
-from transnet_infer.estimator import Estimator
-from transnet_infer.io import ClearPoseDataset
-from transnet_infer.models import INT8_ENTRY, ModelSet, load_manifest
-from transnet_infer.pipeline import crop, normalize
+pytest.importorskip("torch", reason="needs the 'export' extra: pip install '.[export]'")
+pytest.importorskip("onnx", reason="needs the 'export' extra: pip install '.[export]'")
+
+import onnx  # noqa: E402
+import torch  # noqa: E402
+
+from export.nets import DepthNet, NormalNet, PointformerNet, Stage1Net  # noqa: E402
+from export.quantize import INT8_FILE, add_int8_graph, calibration_feeds, output_head_nodes, stage1_metrics  # noqa: E402
+from export.to_onnx import export_models  # noqa: E402
+from transnet_infer.categories import CATEGORIES  # noqa: E402
+from transnet_infer.cli import main as cli_main  # noqa: E402
+from transnet_infer.errors import InputError, ModelError  # noqa: E402
+from transnet_infer.estimator import Estimator  # noqa: E402
+from transnet_infer.io import ClearPoseDataset  # noqa: E402
+from transnet_infer.models import INT8_ENTRY, ModelSet, load_manifest, sha256_file  # noqa: E402
+from transnet_infer.pipeline import crop, normalize  # noqa: E402
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "synthetic_scene"
 P, N = 32, 32
@@ -154,7 +158,7 @@ def test_manifest_entry_verifies(folders):
     fp32, int8 = folders
     raw = json.loads((int8 / "manifest.json").read_text())
     entry = raw[INT8_ENTRY]
-    assert entry["sha256"] == sha256_of(int8 / INT8_FILE)
+    assert entry["sha256"] == sha256_file(int8 / INT8_FILE)
     assert entry["inputs"] == raw["stage1"]["inputs"] and entry["outputs"] == raw["stage1"]["outputs"]
     meta = {p.key: p.value for p in onnx.load(str(int8 / INT8_FILE)).metadata_props}
     assert meta["transnet_infer.stage"] == INT8_ENTRY and meta["transnet_infer.precision"] == "int8"

@@ -8,17 +8,21 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-import torch
 
-from export.nets import DepthNet, NormalNet, PointformerNet, Stage1Net
-from export.quantize import main as quantize_main
-from export.synth.__main__ import main as synth_main
-from export.train import stage1 as s1
-from export.train import stage2 as s2
-from export.train.__main__ import EXIT_STOPPED
-from export.train.__main__ import main as train_main
-from export.train.augment import AugmentConfig, color_jitter, crop_jitter, degrade, depth_dropout, mask_noise
-from export.train.data import (
+pytest.importorskip("torch", reason="needs the 'export' extra: pip install '.[export]'")
+pytest.importorskip("mitsuba", reason="needs the 'synth' extra: pip install '.[synth]'")
+
+import torch  # noqa: E402
+
+from export.nets import DepthNet, NormalNet, PointformerNet, Stage1Net  # noqa: E402
+from export.quantize import main as quantize_main  # noqa: E402
+from export.synth.__main__ import main as synth_main  # noqa: E402
+from export.train import stage1 as s1  # noqa: E402
+from export.train import stage2 as s2  # noqa: E402
+from export.train.__main__ import EXIT_STOPPED  # noqa: E402
+from export.train.__main__ import main as train_main  # noqa: E402
+from export.train.augment import AugmentConfig, color_jitter, crop_jitter, degrade, depth_dropout, mask_noise  # noqa: E402
+from export.train.data import (  # noqa: E402
     CacheSettings,
     NormConstants,
     PatchDataset,
@@ -27,12 +31,12 @@ from export.train.data import (
     load_windows,
     resolve_split,
 )
-from export.train.loop import Budget, read_log, resume_records
-from transnet_infer.categories import CATEGORIES
-from transnet_infer.errors import InputError
-from transnet_infer.evaluation.plots import CURVES
-from transnet_infer.io import ClearPoseDataset, category_mean_sizes
-from transnet_infer.pipeline.crop import box_from_mask, crop_instance
+from export.train.loop import Budget, read_log, resume_records  # noqa: E402
+from transnet_infer.categories import CATEGORIES  # noqa: E402
+from transnet_infer.errors import InputError  # noqa: E402
+from transnet_infer.evaluation.plots import CURVES  # noqa: E402
+from transnet_infer.io import ClearPoseDataset, category_mean_sizes  # noqa: E402
+from transnet_infer.pipeline.crop import box_from_mask, crop_instance  # noqa: E402
 
 P = 32
 TINY_STAGE2 = {"dim": 32, "blocks": 1, "heads": 2, "ffn_mult": 2, "global_dim": 32, "decoder_dim": 32}
