@@ -3,7 +3,9 @@
     python benchmarks/scaling.py [--scenes 10] [--repeats 3] [--json results.json]
 
 The input is the example scene (examples/synthetic_scene: 640 x 480 frames, 4 objects each)
-repeated ``--scenes`` times through symbolic links, so 3 x scenes frames of ClearPose size. Every
+repeated ``--scenes`` times as distinct scene folders of hard links to its files (copies where
+the temporary folder is on another file system), so 3 x scenes frames of ClearPose size. (Links
+to one scene folder would be read once: the readers walk each real folder once.) Every
 configuration runs ``--repeats`` times; the medians are reported (the CPU is shared: see
 docs/SCALING.md). Measured:
 
@@ -22,6 +24,7 @@ import argparse
 import io
 import json
 import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -44,13 +47,18 @@ BATCH_SIZE = 4
 
 
 def make_input(root: Path, scenes: int) -> Path:
-    """A ClearPose-layout root whose ``scenes`` scenes are links to the example scene."""
+    """A ClearPose-layout root with ``scenes`` distinct scene folders, each the example scene's files."""
     root.mkdir(parents=True)
     (root / "objects.csv").symlink_to(EXAMPLE / "objects.csv")
     (root / "model").symlink_to(EXAMPLE / "model", target_is_directory=True)
-    (root / "test").mkdir()
     for i in range(scenes):
-        (root / "test" / f"scene_{i:05d}").symlink_to(EXAMPLE_SCENE, target_is_directory=True)
+        scene = root / "test" / f"scene_{i:05d}"
+        scene.mkdir(parents=True)
+        for file in EXAMPLE_SCENE.iterdir():
+            try:
+                os.link(file, scene / file.name)
+            except OSError:  # another file system, or no hard links there
+                shutil.copy2(file, scene / file.name)
     return root
 
 

@@ -1,7 +1,12 @@
-"""The example scripts run on a capture made from the bundled example scene."""
+"""The example scripts: run exactly as the README shows them on the bundled example, and on a
+capture made from it."""
 
 import importlib.util
 import json
+import os
+import re
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +17,37 @@ from transnet_infer.io import images as imageio
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "examples" / "synthetic_scene"
+
+
+def _readme_examples() -> str:
+    """The README's bash block that runs the example scripts."""
+    blocks = re.findall(r"```bash\n(.*?)```", (ROOT / "README.md").read_text(), flags=re.S)
+    (block,) = [b for b in blocks if "examples/embed_estimator.py" in b]
+    return block
+
+
+def test_the_readme_runs_the_examples_on_the_bundled_example():
+    block = _readme_examples()
+    assert "examples/realsense_capture.py" in block
+    # `python` is this interpreter, as in the environment the README's install made.
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
+    run = subprocess.run(["bash", "-euo", "pipefail", "-c", block], cwd=ROOT, env=env, capture_output=True,
+                         text=True, timeout=600)
+    assert run.returncode == 0, run.stdout + run.stderr
+    lines = run.stdout.splitlines()
+    assert any(line.startswith("3 frames in") and line.endswith("0 failed") for line in lines)
+    assert sum("test/scene_00000/000000 #" in line for line in lines) == 4
+    estimate = json.loads(lines[-1])  # realsense_capture's predictions line
+    assert [o["category"] for o in estimate["objects"]] == ["bowl", "bottle"]
+    assert "Traceback" not in run.stderr
+
+
+def test_embed_estimator_refuses_a_bad_folder_clearly(tmp_path, capsys):
+    assert _script("embed_estimator").main([str(tmp_path / "nothing")]) == 2
+    assert _script("embed_estimator").main([str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert f"error: {tmp_path / 'nothing'}: not a folder" in err
+    assert f"error: {tmp_path}: no *-color.png in this folder or below it" in err
 
 
 def _script(name: str):

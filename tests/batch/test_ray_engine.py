@@ -174,8 +174,8 @@ def test_example_scene_same_output_as_local(ray_runtime, example_local, tmp_path
     for key in EXAMPLE_KEYS:
         ours = cv2.imread(str(out / "vis" / f"{key}.png"))
         assert ours is not None and (ours == cv2.imread(str(example_local / "vis" / f"{key}.png"))).all()
-    assert bop_rows_without_time(out / "predictions_bop.csv") == bop_rows_without_time(
-        example_local / "predictions_bop.csv")
+    assert bop_rows_without_time(out / "transnet_clearpose-test.csv") == bop_rows_without_time(
+        example_local / "transnet_clearpose-test.csv")
 
 
 def test_corrupt_frames_give_the_same_error_lines(ray_runtime, tmp_path):
@@ -276,8 +276,8 @@ def test_command_line_joins_a_running_cluster(ray_runtime, example_local, tmp_pa
     assert "3 frames: 3 estimated" in run.stdout
     assert without_timings(load_jsonl(out / "predictions.jsonl")) == without_timings(
         load_jsonl(example_local / "predictions.jsonl"))
-    assert bop_rows_without_time(out / "predictions_bop.csv") == bop_rows_without_time(
-        example_local / "predictions_bop.csv")
+    assert bop_rows_without_time(out / "transnet_clearpose-test.csv") == bop_rows_without_time(
+        example_local / "transnet_clearpose-test.csv")
 
 
 def test_command_line_local_runtime_ctrl_c_then_resume(ray_runtime, many_frames, tmp_path):

@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from ..errors import DatasetError, InputError
+from .walk import file_problem
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -51,8 +52,9 @@ def _png_structure_problem(data: bytes) -> str | None:
 def _read_image(path: str | Path) -> np.ndarray:
     """Decode an image file unchanged (bit depth and channels as stored; colour as BGR)."""
     path = Path(path)
-    if not path.is_file():
-        raise DatasetError(path, "missing file")
+    problem = file_problem(path)
+    if problem:
+        raise DatasetError(path, problem)
     try:
         data = path.read_bytes()
     except OSError as exc:

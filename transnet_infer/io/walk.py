@@ -1,4 +1,5 @@
-"""Walking an input tree once per real directory, whatever its symbolic links do.
+"""Walking an input tree once per real directory, whatever its symbolic links do; and what is
+wrong with a path where a file should be.
 
 Links to folders are followed (a capture folder may well be a link to another disk), but a real
 directory is entered only once: a link back to the folder itself or to one above it (``self ->
@@ -11,6 +12,14 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
+
+
+def file_problem(path: Path) -> str | None:
+    """Why ``path`` cannot be read as a file (``"missing file"``, ``"is a directory, not a
+    file"``), or None when it is one (or a link to one)."""
+    if path.is_file():
+        return None
+    return "is a directory, not a file" if path.is_dir() else "missing file"
 
 
 def natural_key(text: str) -> tuple:
