@@ -14,15 +14,6 @@ CORNER_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz
 CORNER_SIGNS.flags.writeable = False
 
 
-def rot_x(angle) -> np.ndarray:
-    """Rotation by ``angle`` (radians) about x, (3, 3); an array of angles gives (..., 3, 3)."""
-    a = np.asarray(angle, dtype=np.float64)
-    c, s = np.cos(a), np.sin(a)
-    zero, one = np.zeros_like(a), np.ones_like(a)
-    rows = [np.stack([one, zero, zero], -1), np.stack([zero, c, -s], -1), np.stack([zero, s, c], -1)]
-    return np.stack(rows, -2)
-
-
 def rot_z(angle) -> np.ndarray:
     """Rotation by ``angle`` (radians) about z, (3, 3); an array of angles gives (..., 3, 3)."""
     a = np.asarray(angle, dtype=np.float64)

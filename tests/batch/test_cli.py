@@ -1,7 +1,7 @@
 """The ``transnet-infer`` command end to end, in-process through ``main(argv)`` and in subprocesses.
 
-The test datasets are written here with cv2 and scipy.io directly: a ClearPose-layout root
-(two scenes, one with metadata.mat and one with per-frame -meta.mat) and a generic folder.
+The test datasets come from tests/builders.py: a ClearPose-layout root (two scenes, one with
+metadata.mat and one with per-frame -meta.mat) and a generic folder.
 """
 
 from __future__ import annotations
@@ -18,124 +18,17 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-import scipy.io as sio
+from builders import MESH_BOXES, OBJECTS, H, W, make_clearpose, make_folder, pose, rot_z
 
 from transnet_infer import __version__
 from transnet_infer.batch.output import read_lines
 from transnet_infer.cli import main
 from transnet_infer.estimator import Estimator
 
-H, W = 120, 160
-K = np.array([[150.0, 0.0, 79.5], [0.0, 150.0, 59.5], [0.0, 0.0, 1.0]])
-FACTOR = 1000.0
-OBJECTS = {1: "water_cup_1", 2: "bottle_1", 3: "beaker_1"}
-# Mesh boxes [low, high] in model coordinates; not box-centred, as in ClearPose.
-MESH_BOXES = {
-    "water_cup_1": ([-0.04, -0.04, 0.0], [0.04, 0.04, 0.10]),
-    "bottle_1": ([-0.035, -0.035, 0.0], [0.035, 0.035, 0.2]),
-    "beaker_1": ([-0.03, -0.03, 0.0], [0.03, 0.03, 0.08]),
-}
-# Model origin of each object per frame: image centres spread over the frame.
-PLACES = {1: (-0.12, 0.0, 0.7), 2: (0.1, -0.05, 0.75), 3: (0.05, 0.12, 0.8)}
 REPO = Path(__file__).resolve().parents[2]
 
 # Run the CLI on the models shipped with the package.
 MODEL_ARGS: list[str] = []
-
-
-def rot_x(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-
-
-def rot_z(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-
-
-def pose(object_id: int, frame: int) -> tuple[np.ndarray, np.ndarray]:
-    """Upright-ish objects (z toward -y of the camera: up), turned a little per frame."""
-    R = rot_x(-np.pi / 2 + 0.2) @ rot_z(0.3 * frame + object_id)
-    t = np.array(PLACES[object_id]) + [0.01 * frame, 0.0, 0.0]
-    return R, t
-
-
-def frame_images(frame: int, ids=(1, 2, 3)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """RGB, raw depth (mm) and label: a table at 0.9 m and a disc per object at its depth."""
-    rng = np.random.default_rng(frame)
-    rgb = rng.integers(40, 200, (H, W, 3), dtype=np.uint8)
-    depth = np.full((H, W), 900, np.uint16)
-    label = np.zeros((H, W), np.uint8)
-    v, u = np.mgrid[:H, :W]
-    for object_id in ids:
-        R, t = pose(object_id, frame)
-        low, high = (np.asarray(b) for b in MESH_BOXES[OBJECTS[object_id]])
-        centre = t + R @ ((low + high) / 2)
-        uc, vc = (K @ centre)[:2] / centre[2]
-        disc = (u - uc) ** 2 + (v - vc) ** 2 < 14**2
-        label[disc] = object_id
-        depth[disc] = int(round(centre[2] * 1000)) - 30
-    return rgb, depth, label
-
-
-def write_obj(path: Path, low, high) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    corners = [(x, y, z) for x in (low[0], high[0]) for y in (low[1], high[1]) for z in (low[2], high[2])]
-    path.write_text("".join(f"v {x} {y} {z}\n" for x, y, z in corners) + "f 1 2 3\n")
-
-
-def meta_struct(frame: int, ids=(1, 2, 3)) -> dict:
-    poses = np.zeros((3, 4, len(ids)))
-    for j, object_id in enumerate(ids):
-        R, t = pose(object_id, frame)
-        poses[:, :3, j], poses[:, 3, j] = R, t
-    return {"cls_indexes": np.array(ids, float).reshape(-1, 1), "poses": poses, "intrinsic_matrix": K,
-            "factor_depth": np.array([[FACTOR]])}
-
-
-def write_frame(scene: Path, frame: int) -> None:
-    rgb, depth, label = frame_images(frame)
-    scene.mkdir(parents=True, exist_ok=True)
-    name = f"{frame:06d}"
-    assert cv2.imwrite(str(scene / f"{name}-color.png"), rgb[:, :, ::-1])
-    assert cv2.imwrite(str(scene / f"{name}-depth.png"), depth)
-    assert cv2.imwrite(str(scene / f"{name}-label.png"), label)
-
-
-def make_clearpose(root: Path, frames_scene1=(0, 1, 2), frames_scene2=(3, 4)) -> Path:
-    """set1/scene1 (metadata.mat) and set1/scene2 (per-frame -meta.mat)."""
-    root.mkdir(parents=True)
-    (root / "objects.csv").write_text("".join(f"{i},{n}\n" for i, n in OBJECTS.items()))
-    for name, (low, high) in MESH_BOXES.items():
-        write_obj(root / "model" / name / f"{name}.obj", low, high)
-    scene1 = root / "set1" / "scene1"
-    for f in frames_scene1:
-        write_frame(scene1, f)
-    sio.savemat(scene1 / "metadata.mat", {f"{f:06d}": meta_struct(f) for f in frames_scene1})
-    scene2 = root / "set1" / "scene2"
-    for f in frames_scene2:
-        write_frame(scene2, f)
-        sio.savemat(scene2 / f"{f:06d}-meta.mat", meta_struct(f))
-    return root
-
-
-def make_folder(root: Path, frames=(0, 1, 2)) -> Path:
-    """A generic folder: camera.json for the folder, frame 1 overriding its instances."""
-    root.mkdir(parents=True)
-    for f in frames:
-        rgb, depth, label = frame_images(f)
-        assert cv2.imwrite(str(root / f"{f:06d}-color.png"), rgb[:, :, ::-1])
-        assert cv2.imwrite(str(root / f"{f:06d}-depth.png"), depth)
-        assert cv2.imwrite(str(root / f"{f:06d}-label.png"), label)
-    (root / "camera.json").write_text(json.dumps(
-        {"K": K.tolist(), "depth_unit": 0.001, "instances": {"1": "water_cup", "2": "bottle_1", "3": "beaker"}}))
-    (root / "000001-meta.json").write_text(json.dumps({"instances": {"2": 1}}))
-    return root
-
-
-@pytest.fixture(scope="module")
-def clearpose(tmp_path_factory) -> Path:
-    return make_clearpose(tmp_path_factory.mktemp("data") / "clearpose")
 
 
 @pytest.fixture(scope="module")

@@ -28,6 +28,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from builders import write_json, write_pngs
 
 from transnet_infer.batch import output as output_module
 from transnet_infer.batch.output import read_lines
@@ -89,11 +90,9 @@ def make_folder(root: Path, frames: int) -> Path:
         label[(u - 25 - f % 7) ** 2 + (v - 30) ** 2 < 12**2] = 1
         label[10:45, 50 + f % 5 : 65 + f % 5] = 2
         depth = np.where(label > 0, 700 + 5 * f, 900).astype(np.uint16)
-        assert cv2.imwrite(str(root / f"{f:06d}-color.png"), rng.integers(0, 256, (H, W, 3), dtype=np.uint8))
-        assert cv2.imwrite(str(root / f"{f:06d}-depth.png"), depth)
-        assert cv2.imwrite(str(root / f"{f:06d}-label.png"), label)
-    (root / "camera.json").write_text(json.dumps({"K": K, "depth_unit": 0.001,
-                                                  "instances": {"1": "bowl", "2": "bottle"}}))
+        rgb = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
+        write_pngs(root, f"{f:06d}", {"color": rgb, "depth": depth, "label": label})
+    write_json(root / "camera.json", {"K": K, "depth_unit": 0.001, "instances": {"1": "bowl", "2": "bottle"}})
     return root
 
 
@@ -303,7 +302,7 @@ def test_read_only_output_folder(dataset, tmp_path, mounted, monkeypatch, capsys
     if out.is_mount():
         assert subprocess.run(["mount", "-o", "remount,ro", str(out)]).returncode == 0
     else:  # simulated: every temporary file refuses to be made
-        monkeypatch.setattr(output_module.tempfile, "mkstemp", _raise_oserror(errno.EROFS))
+        monkeypatch.setattr(output_module, "_create_temporary", _raise_oserror(errno.EROFS))
     # Even a resume with nothing to do rewrites the file at its start, so each run fails at once.
     for args in ([], ["--overwrite"], ["--vis"], ["--bop"]):
         assert main(["predict", str(some), "-o", str(out), "--threads", "1", *args]) == 2

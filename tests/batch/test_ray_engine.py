@@ -25,7 +25,8 @@ import pytest
 # Skipped without Ray; under CI the skip is a failure (tests/conftest.py).
 pytest.importorskip("ray", reason="needs the 'ray' extra: pip install '.[ray]'")
 
-from test_cli import load_jsonl, make_clearpose, without_timings
+from builders import make_clearpose
+from test_cli import load_jsonl, without_timings
 
 from transnet_infer.batch import RayOptions, predict_dataset
 from transnet_infer.batch.options import SetupError

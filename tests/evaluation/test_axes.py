@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from builders import rot_x
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -19,7 +20,7 @@ from transnet_infer.evaluation.axes import (
     axis_report,
     format_axis_report,
 )
-from transnet_infer.geometry import rot_x, rot_z
+from transnet_infer.geometry import rot_z
 
 quaternions = st.lists(st.floats(-1.0, 1.0), min_size=4, max_size=4).filter(lambda q: np.linalg.norm(q) > 0.2)
 

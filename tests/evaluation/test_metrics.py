@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from builders import rot_x
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import linprog
@@ -31,7 +32,7 @@ from transnet_infer.evaluation import (
     rotation_error_deg,
     translation_error_cm,
 )
-from transnet_infer.geometry import rot_x, rot_z
+from transnet_infer.geometry import rot_z
 
 # ---------------------------------------------------------------------------------------------
 # helpers and strategies

@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 import pytest
 import scipy.io as sio
+from builders import encode_normals, meta_fields, quaternion_matrix, write_obj, write_pngs
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -38,19 +39,8 @@ OBJECTS = {1: "bottle_1", 2: "water_cup_3", 3: "beaker_1", 4: "bottle_2"}
 DISTRACTOR = 9
 
 
-def quat_to_matrix(q) -> np.ndarray:
-    w, x, y, z = np.asarray(q, dtype=float) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
 def rotation(seed: int) -> np.ndarray:
-    return quat_to_matrix(np.random.default_rng(seed).normal(size=4))
+    return quaternion_matrix(np.random.default_rng(seed).normal(size=4))
 
 
 def mesh_vertices(seed: int, low, high) -> np.ndarray:
@@ -68,28 +58,14 @@ MESHES = {
 }
 
 
-def write_obj(path: Path, vertices: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    lines = ["# test mesh", "mtllib none.mtl"]
-    lines += [f"v {x:.17g} {y:.17g} {z:.17g}" for x, y, z in vertices]
-    lines += ["vn 0 0 1", "vt 0.5 0.5", "f 1/1/1 2/1/1 3/1/1"]
-    path.write_text("\n".join(lines) + "\n")
-
-
 def frame_fields(seed: int, ids=(1, 2, 3), k_name="intrinsic_matrix") -> dict:
     poses = np.zeros((3, 4, len(ids)))
     for j in range(len(ids)):
         # Float-stored poses of real data: a rotation off by ~1e-6.
         poses[:, :3, j] = rotation(seed * 10 + j) + 1e-6 * np.random.default_rng(j).normal(size=(3, 3))
         poses[:, 3, j] = (0.1 * j - 0.1, 0.05 * j, 0.8 + 0.1 * j)
-    return {
-        "cls_indexes": np.array(ids, float).reshape(-1, 1),
-        "poses": poses,
-        k_name: K.copy(),
-        "factor_depth": np.array([[FACTOR]]),
-        "center": np.full((len(ids), 2), 5.0),
-        "bbox": np.full((len(ids), 4), 2.0),
-    }
+    return meta_fields(ids, poses, K, FACTOR, k_name, center=np.full((len(ids), 2), 5.0),
+                       bbox=np.full((len(ids), 4), 2.0))
 
 
 def write_images(scene: Path, frame_id: str, seed: int) -> dict:
@@ -101,17 +77,10 @@ def write_images(scene: Path, frame_id: str, seed: int) -> dict:
     label[1:4, 1:5], label[5:9, 6:12], label[9:, :3], label[0, 10:] = 1, 2, 3, DISTRACTOR
     normals = rng.normal(size=(H, W, 3))
     normals /= np.linalg.norm(normals, axis=2, keepdims=True)
-    encoded = np.rint((normals + 1) / 2 * 255).astype(np.uint8)
+    encoded = encode_normals(normals)
     encoded[0, 0] = 0
-    scene.mkdir(parents=True, exist_ok=True)
-    for suffix, image in [
-        ("color", rgb[..., ::-1]),
-        ("depth", raw),
-        ("depth_true", raw_true),
-        ("label", label),
-        ("normal_true", encoded[..., ::-1]),
-    ]:
-        assert cv2.imwrite(str(scene / f"{frame_id}-{suffix}.png"), image)
+    write_pngs(scene, frame_id, {"color": rgb, "depth": raw, "depth_true": raw_true, "label": label,
+                                 "normal_true": encoded})
     return {"rgb": rgb, "raw": raw, "raw_true": raw_true, "label": label, "normals": normals}
 
 
@@ -122,7 +91,9 @@ def make_dataset(root: Path) -> dict:
         "id,name\n" + "".join(f" {i} , {name}\n" for i, name in OBJECTS.items()) + "\n"
     )
     for name, vertices in MESHES.items():
-        write_obj(root / "model" / name / f"{name}.obj", vertices)
+        # Lines the reader must skip around the vertices: comments, materials, normals, faces.
+        write_obj(root / "model" / name / f"{name}.obj", vertices,
+                  ("# test mesh", "mtllib none.mtl", "vn 0 0 1", "vt 0.5 0.5", "f 1/1/1 2/1/1 3/1/1"))
     truth = {}
     for scene_name, seed in [("scene10", 20), ("scene2", 10)]:
         scene = root / "set2" / scene_name
@@ -567,7 +538,7 @@ points = st.tuples(*[st.floats(-1, 1)] * 3)
 
 @given(quaternions, points, points, points)
 def test_box_centred_translation_maps_the_box_centre(q, t, low, size):
-    R = quat_to_matrix(q)
+    R = quaternion_matrix(q)
     low = np.asarray(low)
     high = low + np.abs(size) + 0.01
     corners = np.array(np.meshgrid(*zip(low, high, strict=True), indexing="ij")).reshape(3, -1).T
@@ -578,7 +549,7 @@ def test_box_centred_translation_maps_the_box_centre(q, t, low, size):
 
 @given(quaternions, st.integers(0, 2**32 - 1))
 def test_nearest_rotation_of_a_noisy_rotation(q, seed):
-    R = quat_to_matrix(q)
+    R = quaternion_matrix(q)
     noisy = R + 1e-4 * np.random.default_rng(seed).normal(size=(3, 3))
     fixed = nearest_rotation(noisy)
     np.testing.assert_allclose(fixed.T @ fixed, np.eye(3), atol=1e-12)

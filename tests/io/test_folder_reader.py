@@ -1,13 +1,13 @@
-"""The generic folder reader (transnet_infer/datasets/folder.py) on folders written here with cv2."""
+"""The generic folder reader (transnet_infer/io/folder.py) on folders written with tests/builders.py."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from builders import write_json, write_pngs
 
 from transnet_infer.errors import DatasetError
 from transnet_infer.io.folder import FolderDataset, parse_instances
@@ -23,15 +23,8 @@ def write_frame(folder: Path, frame_id: str, seed: int, ids=(3, 7)) -> dict:
     label = np.zeros((H, W), np.uint16)
     for j, i in enumerate(ids):
         label[2 + 4 * j : 5 + 4 * j, 2:9] = i
-    folder.mkdir(parents=True, exist_ok=True)
-    assert cv2.imwrite(str(folder / f"{frame_id}-color.png"), rgb[:, :, ::-1])
-    assert cv2.imwrite(str(folder / f"{frame_id}-depth.png"), raw)
-    assert cv2.imwrite(str(folder / f"{frame_id}-label.png"), label)
+    write_pngs(folder, frame_id, {"color": rgb, "depth": raw, "label": label})
     return {"rgb": rgb, "raw": raw, "label": label}
-
-
-def write_json(path: Path, data: dict) -> None:
-    path.write_text(json.dumps(data))
 
 
 @pytest.fixture()

@@ -10,7 +10,6 @@ scipy.io directly. ``TRANSNET_ROBUSTNESS_EXAMPLES`` raises the number of example
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 from pathlib import Path
@@ -19,6 +18,7 @@ import cv2
 import numpy as np
 import pytest
 import scipy.io as sio
+from builders import encode_normals, meta_fields, save_mat, write_json, write_obj, write_objects_csv, write_pngs
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
@@ -33,7 +33,7 @@ SUFFIXES = ("color", "depth", "label", "depth_true", "normal_true")
 
 
 def _images(seed: int) -> dict[str, np.ndarray]:
-    """The five PNGs of a frame, as cv2 writes them (colour and normals in BGR order)."""
+    """The five PNGs of a frame, colour and normals in R, G, B order."""
     rng = np.random.default_rng(seed)
     label = np.zeros((H, W), np.uint8)
     label[4:12, 4:14], label[14:22, 16:30] = 1, 2
@@ -44,7 +44,7 @@ def _images(seed: int) -> dict[str, np.ndarray]:
         "depth": rng.integers(500, 1500, (H, W)).astype(np.uint16),
         "label": label,
         "depth_true": rng.integers(500, 1500, (H, W)).astype(np.uint16),
-        "normal_true": np.rint((n + 1) / 2 * 255).astype(np.uint8),
+        "normal_true": encode_normals(n),
     }
 
 
@@ -52,8 +52,7 @@ def _meta() -> dict:
     poses = np.zeros((3, 4, 2))
     poses[:, :3, 0], poses[:, :3, 1] = np.eye(3), np.diag([1.0, -1.0, -1.0])
     poses[:, 3, 0], poses[:, 3, 1] = (0.0, 0.0, 0.8), (0.1, 0.0, 0.9)
-    return {"cls_indexes": np.array([[1.0], [2.0]]), "poses": poses, "intrinsic_matrix": K.copy(),
-            "factor_depth": np.array([[1000.0]]), "center": np.full((2, 2), 8.0), "bbox": np.full((2, 4), 3.0)}
+    return meta_fields((1, 2), poses, K, 1000.0, center=np.full((2, 2), 8.0), bbox=np.full((2, 4), 3.0))
 
 
 @pytest.fixture(scope="module")
@@ -61,15 +60,11 @@ def pristine(tmp_path_factory) -> Path:
     """A ClearPose-layout root with one scene of one frame (metadata.mat) and its meshes."""
     root = tmp_path_factory.mktemp("pristine") / "ds"
     scene = root / "set1" / "scene1"
-    scene.mkdir(parents=True)
-    (root / "objects.csv").write_text("1,bottle_1\n2,bowl_1\n")
+    write_objects_csv(root, {1: "bottle_1", 2: "bowl_1"})
     for name in ("bottle_1", "bowl_1"):
-        mesh = root / "model" / name / f"{name}.obj"
-        mesh.parent.mkdir(parents=True)
-        mesh.write_text("v -0.03 -0.03 0\nv 0.03 0.03 0.2\n")
-    for suffix, image in _images(0).items():
-        assert cv2.imwrite(str(scene / f"000000-{suffix}.png"), image)
-    sio.savemat(scene / "metadata.mat", {"000000": _meta()})
+        write_obj(root / "model" / name / f"{name}.obj", [[-0.03, -0.03, 0.0], [0.03, 0.03, 0.2]], ())
+    write_pngs(scene, "000000", _images(0))
+    save_mat(scene / "metadata.mat", {"000000": _meta()})
     return root
 
 
@@ -232,10 +227,9 @@ def _folder(tmp_path: Path, camera: dict) -> Path:
     folder = tmp_path / "capture"
     if folder.exists():
         shutil.rmtree(folder)
-    folder.mkdir()
-    for suffix in ("color", "depth", "label"):
-        assert cv2.imwrite(str(folder / f"000000-{suffix}.png"), _images(1)[suffix])
-    (folder / "camera.json").write_text(json.dumps(camera))
+    images = _images(1)
+    write_pngs(folder, "000000", {suffix: images[suffix] for suffix in ("color", "depth", "label")})
+    write_json(folder / "camera.json", camera)
     return folder
 
 

@@ -4,29 +4,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from builders import quaternion_matrix
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from transnet_infer.errors import InputError
-from transnet_infer.geometry import rot_x, rot_z, rotation_problem
+from transnet_infer.geometry import rot_z, rotation_problem
 from transnet_infer.pipeline.rotation import rotation_from_axes
 
 finite = st.floats(-10.0, 10.0, allow_nan=False)
 vectors = st.tuples(finite, finite, finite).map(np.array).filter(lambda v: np.linalg.norm(v) > 1e-3)
 confidence = st.floats(0.0, 1.0)
 positive_confidence = st.floats(1e-6, 1.0)
-
-
-def quaternion_matrix(q) -> np.ndarray:
-    """Rotation matrix of a (w, x, y, z) quaternion, normalised first (independent of the module)."""
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 quaternions = st.tuples(*[st.floats(-1.0, 1.0)] * 4).filter(lambda q: np.linalg.norm(q) > 0.1)
@@ -222,11 +211,10 @@ def test_rot_z_turns_x_toward_y(angle):
     assert_proper(R)
 
 
-def test_rot_x_and_rot_z_are_vectorised():
+def test_rot_z_is_vectorised():
     angles = np.array([[0.0, 1.0], [2.0, 3.0]])
-    for rot, axis in ((rot_z, 2), (rot_x, 0)):
-        R = rot(angles)
-        assert R.shape == (2, 2, 3, 3)
-        np.testing.assert_allclose(R[1, 0], rot(2.0), atol=0)
-        np.testing.assert_array_equal(R[..., axis, axis], 1.0)
-        assert_proper(R[1, 1])
+    R = rot_z(angles)
+    assert R.shape == (2, 2, 3, 3)
+    np.testing.assert_allclose(R[1, 0], rot_z(2.0), atol=0)
+    np.testing.assert_array_equal(R[..., 2, 2], 1.0)
+    assert_proper(R[1, 1])
