@@ -4,10 +4,10 @@
     python tools/reliability_campaign.py --only kills
 
 Runs, and prints a Markdown table of what was tried and what held:
-- the property tests of tests/test_robustness_estimator.py and tests/test_robustness_readers.py
+- the property tests of tests/sdk/test_estimator.py and tests/io/test_robustness_readers.py
   with ``--examples`` generated inputs per property (CI: 25);
-- tests/test_concurrency.py with ``--repeats`` estimates per thread (CI: 3);
-- the SIGKILL campaign of tests/test_faults.py with ``--kills`` random kills (CI: 5), plus a kill
+- tests/sdk/test_concurrency.py with ``--repeats`` estimates per thread (CI: 3);
+- the SIGKILL campaign of tests/batch/test_faults.py with ``--kills`` random kills (CI: 5), plus a kill
   in the middle of each kind of write, at several points of the run.
 """
 
@@ -25,6 +25,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests"))
+sys.path.insert(0, str(REPO / "tests" / "batch"))
 
 
 def pytest_run(files: list[str], env: dict[str, str]) -> tuple[str, float]:
@@ -74,13 +75,13 @@ def main() -> None:
     print("| what | tried | outcome | time |")
     print("|---|---|---|---|")
     if args.only in (None, "properties"):
-        for files in (["tests/test_robustness_estimator.py"], ["tests/test_robustness_readers.py"]):
+        for files in (["tests/sdk/test_estimator.py"], ["tests/io/test_robustness_readers.py"]):
             summary, seconds = pytest_run(files, {"TRANSNET_ROBUSTNESS_EXAMPLES": str(args.examples)})
             print(f"| {files[0]} | {args.examples} generated inputs per property | {summary} | {seconds:.0f} s |",
                   flush=True)
     if args.only in (None, "threads"):
-        summary, seconds = pytest_run(["tests/test_concurrency.py"], {"TRANSNET_THREAD_REPEATS": str(args.repeats)})
-        print(f"| tests/test_concurrency.py | 8 threads x {args.repeats} estimates, one Estimator | {summary} | "
+        summary, seconds = pytest_run(["tests/sdk/test_concurrency.py"], {"TRANSNET_THREAD_REPEATS": str(args.repeats)})
+        print(f"| tests/sdk/test_concurrency.py | 8 threads x {args.repeats} estimates, one Estimator | {summary} | "
               f"{seconds:.0f} s |", flush=True)
     if args.only in (None, "kills"):
         for row in kills(args.kills, args.seed):
