@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
-from test_cli import make_clearpose
+from builders import make_clearpose
 
 from transnet_infer.batch.output import LOCK, OutputLock, atomic_write_bytes
 from transnet_infer.cli import main
