@@ -27,7 +27,6 @@ from pathlib import Path
 import numpy as np
 import onnx
 
-from export.to_onnx import sha256_of
 from transnet_infer.errors import InputError, ModelError, TransNetError
 from transnet_infer.models import (
     INT8_ENTRY,
@@ -38,6 +37,7 @@ from transnet_infer.models import (
     ModelSet,
     load_manifest,
     resolve_inside,
+    sha256_file,
 )
 
 INT8_FILE = f"{INT8_ENTRY}.onnx"
@@ -216,7 +216,7 @@ def add_int8_graph(
         onnx.checker.check_model(model)
         onnx.save(model, str(graph))
         entry = {
-            "file": INT8_FILE, "sha256": sha256_of(graph),
+            "file": INT8_FILE, "sha256": sha256_file(graph),
             "inputs": {k: list(v) for k, v in manifest.stage1.inputs.items()},
             "outputs": {k: list(v) for k, v in manifest.stage1.outputs.items()},
             "precision": "int8", "calibration": dict(calibration),

@@ -1,17 +1,25 @@
 """Export both stages to ONNX with the manifest of docs/ARCHITECTURE.md.
 
 Run as ``python -m export.to_onnx --out models --patch-size 128 --num-points 512 --seed 0
-(--dataset ROOT | --mean-sizes JSON) [--checkpoint-stage1 PATH --checkpoint-stage2 PATH]``.
+(--dataset ROOT | --mean-sizes JSON) [--checkpoint-stage1 PATH --checkpoint-stage2 PATH]``, or
+``python -m export.to_onnx --out models --from-models models --run-dir RUN`` to export a model
+folder's own weights again (read back from its graphs, export/nets/from_onnx.py) with this
+version of the nets' forward pass, keeping its constants and provenance.
+
+The format version, the metadata keys, the point features and the hash are the runtime's
+(transnet_infer.models, transnet_infer.pipeline.points): what is written is what is checked.
+Provenance never holds an absolute path (it ships to users): paths in it are written relative to
+the run folder (``run_dir``, default the working directory).
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime
-import hashlib
 import json
 import math
 import os
+import re
 import shlex
 import shutil
 import subprocess
@@ -38,13 +46,11 @@ from export.nets import (
 from export.nets.pointformer import NUM_POINT_FEATURES
 from transnet_infer.categories import CATEGORIES
 from transnet_infer.errors import InputError, ModelError, TransNetError
+from transnet_infer.models import FORMAT_VERSION, METADATA_MANIFEST_KEY, METADATA_STAGE_KEY, sha256_file
+from transnet_infer.pipeline.points import POINT_FEATURES
 
-FORMAT_VERSION = 1
 OPSET = 18
 EXAMPLE_BATCH = 2  # torch.export specialises sizes 0 and 1; an example of 2 keeps B symbolic
-METADATA_MANIFEST_KEY = "transnet_infer.manifest"
-METADATA_STAGE_KEY = "transnet_infer.stage"
-POINT_FEATURES = ("r", "g", "b", "depth", "nx", "ny", "nz", "rx", "ry", "rz")
 DEFAULT_RGB_MEAN = (0.485, 0.456, 0.406)
 DEFAULT_RGB_STD = (0.229, 0.224, 0.225)
 DEFAULT_DEPTH_NORM: Mapping[str, float] = {"range_min": 0.1, "range_max": 3.0, "margin": 0.1, "min_span": 0.2}
@@ -53,13 +59,25 @@ CHECKPOINT_FORMATS = {stage: f"transnet_infer.checkpoint.{stage}" for stage in (
 _BUILDERS = {"stage1": Stage1Net.from_config, "stage2": PointformerNet.from_config}
 
 
-def sha256_of(path: Path) -> str:
-    """Hex sha256 of a file's bytes."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
+# An absolute POSIX path inside a provenance string: "/" at the start or after a space, "=", quote
+# or bracket, up to the next separator.
+_ABSOLUTE_PATH = re.compile(r"(?:(?<=^)|(?<=[\s=('\"\[]))/[^\s,;:'\")\]]+")
+
+
+def portable_provenance(value: object, run_dir: str | os.PathLike) -> object:
+    """``value`` with every absolute path in its strings rewritten relative to ``run_dir``.
+
+    The manifest ships with the models: the training machine's folders mean nothing elsewhere,
+    while paths relative to the run folder (``.`` itself, ``../synth`` for a dataset beside it)
+    still say which run and which data set.
+    """
+    if isinstance(value, str):
+        return _ABSOLUTE_PATH.sub(lambda m: os.path.relpath(m.group(0), run_dir), value)
+    if isinstance(value, Mapping):
+        return {k: portable_provenance(v, run_dir) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [portable_provenance(v, run_dir) for v in value]
+    return value
 
 
 def _git_commit() -> str | None:
@@ -136,6 +154,21 @@ def _export_graph(
         )
 
 
+def _drop_machine_paths(graph: onnx.GraphProto) -> None:
+    """Remove the node annotations that name files of this machine (the exporter's
+    ``pkg.torch.onnx.stack_trace``: source paths of torch and of this checkout); the graph ships."""
+    for node in graph.node:
+        keep = [(p.key, p.value) for p in node.metadata_props if not _ABSOLUTE_PATH.search(p.value)]
+        del node.metadata_props[:]
+        for key, value in keep:
+            node.metadata_props.add(key=key, value=value)
+        if _ABSOLUTE_PATH.search(node.doc_string):
+            node.doc_string = ""
+        for attr in node.attribute:
+            if attr.type == onnx.AttributeProto.GRAPH:
+                _drop_machine_paths(attr.g)
+
+
 def _stamp(path: Path, stage: str, facts: str, expected: Mapping[str, Mapping[str, list[int]]]) -> dict:
     """Write the manifest facts into the graph's metadata_props, check its interface, and
     return its manifest entry (file, sha256, inputs, outputs)."""
@@ -144,12 +177,13 @@ def _stamp(path: Path, stage: str, facts: str, expected: Mapping[str, Mapping[st
     for side in ("inputs", "outputs"):
         if shapes[side] != expected[side]:
             raise ModelError(path, f"exported {side} {shapes[side]} differ from {expected[side]}")
+    _drop_machine_paths(model.graph)
     ours = {METADATA_MANIFEST_KEY: facts, METADATA_STAGE_KEY: stage}
     kept = {p.key: p.value for p in model.metadata_props if p.key not in ours}
     onnx.helper.set_model_props(model, {**kept, **ours})
     onnx.checker.check_model(model)
     onnx.save(model, str(path))
-    return {"file": path.name, "sha256": sha256_of(path), **shapes}
+    return {"file": path.name, "sha256": sha256_file(path), **shapes}
 
 
 def export_models(
@@ -166,6 +200,7 @@ def export_models(
     rgb_mean: Sequence[float] = DEFAULT_RGB_MEAN,
     rgb_std: Sequence[float] = DEFAULT_RGB_STD,
     depth_norm: Mapping[str, float] = DEFAULT_DEPTH_NORM,
+    run_dir: str | os.PathLike | None = None,
 ) -> Path:
     """Export both stages and write ``stage1.onnx``, ``stage2.onnx`` and ``manifest.json``.
 
@@ -187,6 +222,9 @@ def export_models(
         ``torch_version``, ``created_utc`` and ``git_commit`` are added here.
     crop_scale, min_crop_px, rgb_mean, rgb_std, depth_norm
         Runtime constants recorded in the manifest (docs/ARCHITECTURE.md).
+    run_dir : path, optional
+        The run folder that absolute paths in ``provenance`` are made relative to (default: the
+        working directory); no absolute path reaches the manifest or the graphs' metadata.
 
     Returns
     -------
@@ -220,7 +258,7 @@ def export_models(
         "point_features": list(POINT_FEATURES),
         "categories": _category_table(mean_sizes),
         "provenance": {
-            **provenance,
+            **portable_provenance(dict(provenance), Path.cwd() if run_dir is None else Path(run_dir)),
             "torch_version": torch.__version__.split("+")[0],
             "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             "git_commit": _git_commit(),
@@ -326,13 +364,42 @@ def _parse_args(argv: Sequence[str]) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0, help="initialisation seed of untrained nets")
     parser.add_argument("--checkpoint-stage1", type=Path)
     parser.add_argument("--checkpoint-stage2", type=Path)
-    sizes = parser.add_mutually_exclusive_group(required=True)
+    parser.add_argument("--run-dir", type=Path, help="run folder that provenance paths are made relative to "
+                                                     "(default: the working directory)")
+    sizes = parser.add_mutually_exclusive_group()
     sizes.add_argument("--dataset", type=Path, help="dataset root: mean sizes from its meshes")
     sizes.add_argument("--mean-sizes", type=Path, help='JSON file {"bottle": [sx, sy, sz], ...} (m)')
+    sizes.add_argument("--from-models", type=Path, metavar="DIR",
+                       help="export DIR's own weights again (read from its graphs), keeping its manifest's "
+                            "constants and provenance")
     args = parser.parse_args(argv)
+    if args.dataset is None and args.mean_sizes is None and args.from_models is None:
+        parser.error("one of --dataset, --mean-sizes, --from-models is required")
     if (args.checkpoint_stage1 is None) != (args.checkpoint_stage2 is None):
         parser.error("give both --checkpoint-stage1 and --checkpoint-stage2, or neither")
+    if args.from_models is not None and args.checkpoint_stage1 is not None:
+        parser.error("--from-models takes the weights from its graphs: no checkpoints")
     return args
+
+
+def reexport(args: argparse.Namespace, command: str) -> Path:
+    """``--from-models``: the folder's weights, rebuilt from its graphs, through this forward pass."""
+    from export.nets.from_onnx import nets_from_onnx
+    from transnet_infer.models import load_manifest
+
+    m = load_manifest(args.from_models)
+    stage1, stage2 = nets_from_onnx(args.from_models)
+    # export_models adds torch_version, created_utc and git_commit afresh: the training export's
+    # commit is kept under its own name.
+    old = {k: v for k, v in m.provenance.items() if k not in ("torch_version", "created_utc", "git_commit")}
+    provenance = {**old, "trained_export_commit": m.provenance.get("git_commit"),
+                  "reexport_command": command, "command": m.provenance.get("command", "unrecorded")}
+    return export_models(
+        args.out, stage1, stage2, patch_size=m.patch_size, num_points=m.num_points,
+        mean_sizes={c.name: list(c.mean_size) for c in m.categories}, provenance=provenance,
+        crop_scale=m.crop_scale, min_crop_px=m.min_crop_px, rgb_mean=m.rgb_mean, rgb_std=m.rgb_std,
+        depth_norm=m.raw["depth_norm"], run_dir=args.run_dir,
+    )
 
 
 def _mean_sizes(args: argparse.Namespace) -> tuple[dict[str, list[float]], str]:
@@ -356,6 +423,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parse_args(argv)
     command = shlex.join(["python", "-m", "export.to_onnx", *argv])
     try:
+        if args.from_models is not None:
+            print(f"wrote {reexport(args, command)}")
+            return 0
         mean_sizes, sizes_from = _mean_sizes(args)
         if args.checkpoint_stage1 is None:
             torch.manual_seed(args.seed)
@@ -377,7 +447,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             }
         manifest = export_models(
             args.out, stage1, stage2, patch_size=args.patch_size, num_points=args.num_points,
-            mean_sizes=mean_sizes, provenance=provenance,
+            mean_sizes=mean_sizes, provenance=provenance, run_dir=args.run_dir,
         )
     except TransNetError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -8,6 +8,8 @@ parameter it came from, except where it rewrote the operator:
 - ``nn.Linear`` becomes ``MatMul`` by an unnamed (in, out) constant, then ``Add`` of
   ``<module>.bias``: the weight is the transposed constant feeding the MatMul before that Add;
   the last layer of each decoder becomes ``Gemm`` with ``<module>.weight`` (transB = 1).
+- A Linear whose weight the forward pass slices (the decoders' first layers, applied in a
+  per-point and a per-instance part) keeps ``<module>.weight`` and ``<module>.bias``.
 - ``Conv2d`` (no bias) + ``BatchNorm2d`` in eval mode is folded into one ``Conv`` with
   ``<conv>.weight`` and ``<conv>.weight_bias``: the conv takes the folded weight and the batch
   norm becomes the identity plus that bias (mean 0, variance 1 - eps, scale 1).
@@ -75,7 +77,8 @@ def _state(net: nn.Module, path: Path) -> dict[str, torch.Tensor]:
             other = next(i for i in node.input if i != bias)
             matmul = producer.get(other)
             if matmul is None or matmul.op_type != "MatMul" or matmul.input[1] not in init:
-                raise ValueError(f"{path.name}: {bias} is not added to a MatMul by a constant")
+                # A weight used in parts (the decoders' first layers) keeps its own name: taken below.
+                continue
             state[bias.removesuffix(".bias") + ".weight"] = init[matmul.input[1]].T
             state[bias] = init[bias]
     # What the exporter kept under its own name: LayerNorm scales and shifts, unfused biases.

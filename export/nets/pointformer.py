@@ -62,6 +62,13 @@ class _TransformerBlock(nn.Module):
 class _PointDecoder(nn.Module):
     """Shared per-point MLP, max over points, then a linear output layer.
 
+    Its input is, per point, [per-point feature, per-instance feature, extra] (the per-instance
+    part: global feature and one-hot category, the same for every point; ``extra``: xyz for the
+    translation decoder). The first layer is one Linear on that concatenation, but computed in two
+    parts: the per-instance columns once per instance, added to the per-point product, which
+    leaves out (global_dim + categories) / in_dim of the first layer's multiply-adds (262 of 390
+    channels, 9.4 % of stage 2's) with the same weights and the same answer to float rounding.
+
     The max is taken over hidden features, not over the regressed values: a max of the answers
     themselves would bias every output upward.
     """
@@ -71,8 +78,16 @@ class _PointDecoder(nn.Module):
         self.mlp = _mlp([in_dim, hidden, hidden])
         self.out = nn.Linear(hidden, out_dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.out(self.mlp(x).amax(dim=1))
+    def forward(self, point: torch.Tensor, instance: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
+        first: nn.Linear = self.mlp[0]
+        d, e = point.shape[-1], instance.shape[-1]
+        w = first.weight
+        h = point @ w[:, :d].T
+        if extra is not None:
+            h = h + extra @ w[:, d + e :].T
+        # (B, hidden) once per instance, broadcast over the N points.
+        h = h + (instance @ w[:, d : d + e].T + first.bias).unsqueeze(1)
+        return self.out(self.mlp[1:](h).amax(dim=1))
 
 
 def _axis_and_confidence(raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -151,11 +166,10 @@ class PointformerNet(nn.Module):
             feat = block(feat)
         feat = self.norm(feat)
         glob = self.pool(feat).amax(dim=1)
-        n = points.shape[1]
-        dec_in = torch.cat(
-            [feat, glob.unsqueeze(1).expand(-1, n, -1), category.unsqueeze(1).expand(-1, n, -1)], dim=-1
-        )
-        z_axis, z_conf = _axis_and_confidence(self.z_dec(dec_in))
-        x_axis, x_conf = _axis_and_confidence(self.x_dec(dec_in))
-        t_res = self.t_dec(torch.cat([dec_in, xyz], dim=-1))
-        return t_res, z_axis, z_conf, x_axis, x_conf, self.s_dec(dec_in)
+        # Each decoder's input per point is [feat, glob, category] (+ xyz for t): the per-instance
+        # part [glob, category] enters once per instance (_PointDecoder).
+        instance = torch.cat([glob, category], dim=-1)
+        z_axis, z_conf = _axis_and_confidence(self.z_dec(feat, instance))
+        x_axis, x_conf = _axis_and_confidence(self.x_dec(feat, instance))
+        t_res = self.t_dec(feat, instance, xyz)
+        return t_res, z_axis, z_conf, x_axis, x_conf, self.s_dec(feat, instance)

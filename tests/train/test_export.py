@@ -171,12 +171,15 @@ def test_cli_exports_checkpoints_and_records_provenance(tmp_path):
     (tmp_path / "sizes.json").write_text(json.dumps(MEAN_SIZES))
     argv = ["--out", str(tmp_path / "models"), "--patch-size", str(P), "--num-points", "64",
             "--checkpoint-stage1", str(tmp_path / "s1.pt"), "--checkpoint-stage2", str(tmp_path / "s2.pt"),
-            "--mean-sizes", str(tmp_path / "sizes.json")]
+            "--mean-sizes", str(tmp_path / "sizes.json"), "--run-dir", str(tmp_path)]
     assert main(argv) == 0
     manifest = json.loads((tmp_path / "models" / "manifest.json").read_text())
     prov = manifest["provenance"]
     assert prov["trained"] is True and prov["data_seed"] == 7 and "synthetic v1" in prov["data"]
-    assert prov["command"] == "python -m export.to_onnx " + " ".join(argv)
+    # The command as given, its paths relative to the run folder: the manifest ships without them.
+    assert prov["command"] == ("python -m export.to_onnx --out models --patch-size 32 --num-points 64 "
+                               "--checkpoint-stage1 s1.pt --checkpoint-stage2 s2.pt "
+                               "--mean-sizes sizes.json --run-dir .")
     assert manifest["num_points"] == 64
     # The graph carries the checkpoint's weights, not fresh ones.
     _compare(tmp_path / "models" / "stage2.onnx", stage2, _stage2_inputs(3, 64, seed=1))
