@@ -21,7 +21,7 @@ On the bundled example (the README runs this)::
     python examples/realsense_capture.py --color $S/000000-color.png --depth $S/000000-depth.png \
         --intrinsics 601.3,601.3,334.7,248 --mask bowl=$S/000000-label.png:5 --mask bottle=$S/000000-label.png:3
 
-Prints one line per instance and a JSON object in the predictions.jsonl form (SPEC 4). No
+Prints one line per instance and a JSON object in the predictions.jsonl form (docs/SPEC.md §4.2). No
 pyrealsense2 import: the camera's files are enough.
 """
 
@@ -52,7 +52,7 @@ def intrinsics_from_json(path: str) -> tuple[np.ndarray, float | None]:
     if "K" in data:
         K = np.array(data["K"], dtype=np.float64)
     elif all(k in data for k in ("fx", "fy", "ppx", "ppy")):
-        # rs.intrinsics: ppx/ppy is the principal point in pixels with integer pixel centres, as in SPEC 1.
+        # rs.intrinsics: ppx/ppy is the principal point in pixels with integer pixel centres, as in docs/SPEC.md §1.1.
         K = np.array([[data["fx"], 0.0, data["ppx"]], [0.0, data["fy"], data["ppy"]], [0.0, 0.0, 1.0]])
     else:
         raise InputError("--intrinsics", f"{path} needs 'K' or the rs.intrinsics fields fx, fy, ppx, ppy")

@@ -1,4 +1,4 @@
-"""Physically based synthetic transparent-object RGB-D data in the ClearPose layout (SPEC 3).
+"""Physically based synthetic transparent-object RGB-D data in the ClearPose layout (docs/SPEC.md §3.2).
 
 Mitsuba 3 renders the colour (dielectric glass: refraction, Fresnel, total internal reflection);
 ground truth is ray-cast at pixel centres; raw depth comes from a sensor model of ToF /

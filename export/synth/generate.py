@@ -22,7 +22,7 @@ from export.synth.profiles import LEGACY_VARIETY, BaseCamera, Variety
 from export.synth.scene import SPLITS, LibraryObject, SceneSpec, build_library, sample_scene, scene_rng
 from transnet_infer.errors import DatasetError, InputError
 
-#: ClearPose's camera at 640 x 480 (fx, fy, cx, cy), pixel-centre convention of SPEC 1.
+#: ClearPose's camera at 640 x 480 (fx, fy, cx, cy), pixel-centre convention of docs/SPEC.md §1.1.
 CLEARPOSE_K = (601.3, 601.3, 334.7, 248.0)
 CLEARPOSE_SIZE = (640, 480)
 _FRAME_STREAM = 1

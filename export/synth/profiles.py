@@ -28,7 +28,7 @@ LIGHT_KINDS = ("area", "spot")
 
 @dataclass(frozen=True)
 class BaseCamera:
-    """A pinhole camera at its native resolution (fx = fy = f, SPEC 1 pixel-centre convention)."""
+    """A pinhole camera at its native resolution (fx = fy = f, docs/SPEC.md §1.1 pixel-centre convention)."""
 
     name: str
     width: int

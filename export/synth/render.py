@@ -6,7 +6,7 @@ only the object regions are rendered at full quality, through the film's crop wi
 (``crop_offset_x/y``, ``crop_width/height`` of ``hdrfilm``); the rest of the frame comes from a
 cheap low-resolution render, upsampled, and the two are blended across a feathered border.
 Ground truth: one ray per pixel
-centre (SPEC 1: integer (u, v) is a pixel centre), cast with ``Scene.ray_intersect`` from the
+centre (docs/SPEC.md §1.1: integer (u, v) is a pixel centre), cast with ``Scene.ray_intersect`` from the
 same K that is written to metadata, so depth, normals and labels are exact, not filtered.
 
 Mitsuba's camera looks along local +z with +x to the left and +y up, and its film coordinate

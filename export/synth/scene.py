@@ -308,7 +308,7 @@ def sample_scene(rng: np.random.Generator, library: tuple[LibraryObject, ...], s
     variety : Variety
         Ranges of camera distance and elevation, glass, lights, environment, table and textures.
     first_distractor_label : int, optional
-        Label of the first distractor; default one above the highest library id (SPEC 3).
+        Label of the first distractor; default one above the highest library id (docs/SPEC.md §3.6).
     """
     if split not in SPLITS:
         raise InputError("split", f"must be one of {SPLITS}, got {split!r}")

@@ -4,7 +4,7 @@ Every object is a closed solid (outer surface, rim, inner surface, floor) so tha
 BSDF has a well-defined inside. Axial objects are lofts of a 2D profile (r, z) traced from the
 axis at the bottom, up the outside, over a rounded rim and down the inside back to the axis;
 containers loft the same kind of profile over superellipse rings; tableware adds a swept-tube
-handle (and, for jugs, a pulled-out spout). Meshes come out in the canonical frame of SPEC 1:
+handle (and, for jugs, a pulled-out spout). Meshes come out in the canonical frame of docs/SPEC.md §1.4:
 box-centred, z up, x toward the handle / along the longer side, metres.
 """
 
@@ -60,7 +60,7 @@ def merge(meshes: Sequence[Mesh]) -> Mesh:
 
 
 def box_centred(mesh: Mesh) -> Mesh:
-    """Translate a mesh so that its axis-aligned box is centred on the origin (SPEC 1)."""
+    """Translate a mesh so that its axis-aligned box is centred on the origin (docs/SPEC.md §1.4)."""
     centre = (mesh.vertices.max(0) + mesh.vertices.min(0)) / 2.0
     return Mesh(mesh.vertices - centre, mesh.faces)
 
@@ -364,7 +364,7 @@ def tableware(rng: np.random.Generator) -> Mesh:
     return box_centred(merge([body, grip]))
 
 
-#: One generator per category name of SPEC 2.
+#: One generator per category name of docs/SPEC.md §2.1.
 GENERATORS: dict[str, Callable[[np.random.Generator], Mesh]] = {
     "bottle": bottle, "bowl": bowl, "container": container,
     "tableware": tableware, "water_cup": water_cup, "wine_cup": wine_cup,

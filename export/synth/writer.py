@@ -1,4 +1,4 @@
-"""Writing the ClearPose layout (SPEC 3): meshes, objects.csv, per-frame PNGs, metadata.mat.
+"""Writing the ClearPose layout (docs/SPEC.md §3.2): meshes, objects.csv, per-frame PNGs, metadata.mat.
 
 Every file is written to a temporary name in its folder and renamed into place, so an
 interrupted run never leaves a half-written file under a final name (resume relies on this).
@@ -54,7 +54,7 @@ def depth_to_png(depth: np.ndarray, factor: float = FACTOR_DEPTH) -> np.ndarray:
 
 
 def encode_normals(normals: np.ndarray) -> np.ndarray:
-    """SPEC 1 encoding: uint8 RGB = (n + 1) / 2 * 255; zero vectors -> (0, 0, 0)."""
+    """docs/SPEC.md §1.6 encoding: uint8 RGB = (n + 1) / 2 * 255; zero vectors -> (0, 0, 0)."""
     out = np.round((normals + 1.0) / 2.0 * 255.0).clip(0, 255).astype(np.uint8)
     out[np.linalg.norm(normals, axis=-1) < 0.5] = 0
     return out
@@ -104,7 +104,7 @@ def write_json(path: Path, obj: object) -> None:
 
 def frame_record(K: np.ndarray, ids: np.ndarray, poses: np.ndarray, centers: np.ndarray,
                  bboxes: np.ndarray) -> dict[str, np.ndarray]:
-    """The per-frame struct of metadata.mat (SPEC 3) for n instances.
+    """The per-frame struct of metadata.mat (docs/SPEC.md §3.4) for n instances.
 
     Parameters
     ----------

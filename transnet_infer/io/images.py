@@ -1,6 +1,6 @@
-"""Image files of SPEC sections 1 and 3: colour, uint16 depth, labels and encoded normals.
+"""Image files of docs/SPEC.md §1.1, §1.3, §1.6: colour, uint16 depth, labels and encoded normals.
 
-Readers return arrays in the in-memory conventions of SPEC 1 (RGB channel order, float32
+Readers return arrays in the in-memory conventions of docs/SPEC.md §1 (RGB channel order, float32
 metres with 0 = invalid, unit normals with 0 = none) and raise :class:`DatasetError` naming the
 file when it is missing, unreadable, truncated, or of the wrong bit depth or channel count.
 Writers take the in-memory form and raise :class:`InputError` for unusable arrays.
@@ -24,7 +24,7 @@ from .walk import file_problem
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 # A unit normal quantised to uint8 per channel has a decoded length within sqrt(3)/255 of 1; a
-# pixel much further off is not the SPEC 1 encoding (or not a normal map at all).
+# pixel much further off is not the docs/SPEC.md §1.6 encoding (or not a normal map at all).
 _NORMAL_LENGTH_TOLERANCE = 0.25
 
 
@@ -154,7 +154,7 @@ def depth_to_metres(raw: np.ndarray, unit: float) -> np.ndarray:
 def metres_to_raw(depth: np.ndarray, unit: float) -> np.ndarray:
     """Convert depth in metres to raw uint16 units, rounding to the nearest unit.
 
-    Invalid depths (0, negative, NaN, inf; SPEC 1) become 0. Depths below half a unit round to
+    Invalid depths (0, negative, NaN, inf; docs/SPEC.md §1.3) become 0. Depths below half a unit round to
     0 and so become invalid too.
 
     Raises
@@ -236,7 +236,7 @@ def write_label(path: str | Path, label: np.ndarray) -> None:
 
 
 def encode_normals(normals: np.ndarray) -> np.ndarray:
-    """Encode unit normals as uint8 RGB per SPEC 1: ``round((n + 1) / 2 * 255)``.
+    """Encode unit normals as uint8 RGB per docs/SPEC.md §1.6: ``round((n + 1) / 2 * 255)``.
 
     Parameters
     ----------
@@ -276,7 +276,7 @@ def _decode_normals_with_length(encoded: np.ndarray) -> tuple[np.ndarray, np.nda
 
 
 def decode_normals(encoded: np.ndarray) -> np.ndarray:
-    """Decode SPEC 1 uint8 RGB normals to (H, W, 3) float32 unit vectors; (0, 0, 0) decodes to 0.
+    """Decode docs/SPEC.md §1.6 uint8 RGB normals to (H, W, 3) float32 unit vectors; (0, 0, 0) decodes to 0.
 
     Decoded vectors are re-normalised, which removes most of the quantisation error in length.
     """
@@ -284,7 +284,7 @@ def decode_normals(encoded: np.ndarray) -> np.ndarray:
 
 
 def read_normals(path: str | Path) -> np.ndarray:
-    """Read an encoded normal PNG (SPEC 1) as (H, W, 3) float32 unit normals, 0 = none.
+    """Read an encoded normal PNG (docs/SPEC.md §1.6) as (H, W, 3) float32 unit normals, 0 = none.
 
     Raises
     ------
@@ -308,5 +308,5 @@ def read_normals(path: str | Path) -> np.ndarray:
 
 
 def write_normals(path: str | Path, normals: np.ndarray) -> None:
-    """Write (H, W, 3) camera-frame normals as a SPEC 1 encoded PNG."""
+    """Write (H, W, 3) camera-frame normals as a docs/SPEC.md §1.6 encoded PNG."""
     _write_png(path, np.ascontiguousarray(encode_normals(normals)[:, :, ::-1]))
