@@ -237,7 +237,8 @@ def add_int8_graph(
 
 
 def stage1_metrics(
-    model_dir: str | os.PathLike, root: str | os.PathLike, precision: str, threads: int | None = None
+    model_dir: str | os.PathLike, root: str | os.PathLike, precision: str, threads: int | None = None,
+    backend: str = "onnxruntime",
 ) -> dict[str, dict]:
     """Depth and normal errors of stage 1 against the ground truth of a dataset, in patch space.
 
@@ -260,7 +261,7 @@ def stage1_metrics(
     from transnet_infer.io import ClearPoseDataset
     from transnet_infer.pipeline import crop
 
-    estimator = Estimator(model_dir, threads=threads, precision=precision)
+    estimator = Estimator(model_dir, threads=threads, precision=precision, backend=backend)
     depth_acc, normal_acc, patches = DepthAccumulator(), NormalAccumulator(), 0
     dataset = ClearPoseDataset(root, load_true=True)
     for ref in dataset.refs():
