@@ -22,6 +22,7 @@ from . import backends
 from .backends import TensorInfo
 from .categories import BY_ID, SYMMETRIES
 from .errors import InputError, ModelError
+from .inputs import is_integer, is_number
 
 MANIFEST_NAME = "manifest.json"
 FORMAT_VERSION = 1
@@ -168,13 +169,13 @@ class _Getter:
 
     def int_(self, key: str, minimum: int | None = None) -> int:
         v = self._get(key)
-        if isinstance(v, bool) or not isinstance(v, int) or (minimum is not None and v < minimum):
+        if not is_integer(v) or (minimum is not None and v < minimum):
             raise self._bad(key, "an integer" + (f" >= {minimum}" if minimum is not None else ""))
         return v
 
     def float_(self, key: str, minimum: float | None = None) -> float:
         v = self._get(key)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+        if not is_number(v) or not np.isfinite(v):
             raise self._bad(key, "a finite number")
         if minimum is not None and v < minimum:
             raise self._bad(key, f"a number >= {minimum}")
@@ -185,7 +186,7 @@ class _Getter:
         ok = (
             isinstance(v, list)
             and len(v) == n
-            and all(isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in v)
+            and all(is_number(x) and np.isfinite(x) for x in v)
         )
         if not ok or (positive and min(v) <= 0):
             raise self._bad(key, f"a list of {n} finite{' positive' if positive else ''} numbers")
@@ -368,7 +369,7 @@ class ModelSet:
         backend, precision = backends.check_choice(backend, precision)
         if backend != "onnxruntime" and providers:
             raise InputError("providers", f"are onnxruntime's; backend={backend!r} takes none, got {list(providers)}")
-        if threads is not None and (not isinstance(threads, int) or isinstance(threads, bool) or threads < 1):
+        if threads is not None and (not is_integer(threads) or threads < 1):
             raise ModelError(self.model_dir, f"threads must be a positive integer, got {threads!r}")
         bf16_capable = False
         if backend == "openvino":

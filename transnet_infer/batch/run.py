@@ -22,6 +22,7 @@ from ..errors import (
     OutputError,
     TransNetError,
 )
+from ..inputs import is_integer
 from ..io.sources import InputSource
 from .local import parallel_records, serial_records
 from .options import DEFAULT_BATCH_SIZE, ENGINES, PredictOptions, RayOptions, SetupError, Summary, vis_path
@@ -222,7 +223,7 @@ def predict_dataset(
     if engine not in ENGINES:
         raise InputError("engine", f"must be one of {ENGINES}, got {engine!r}")
     for name, value in (("workers", workers), ("batch_size", batch_size), ("actors", actors)):
-        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+        if value is not None and (not is_integer(value) or value < 1):
             raise InputError(name, f"expected a positive integer, got {value!r}")
     ray_only = {"actors": actors is not None, "batch_size": batch_size != DEFAULT_BATCH_SIZE,
                 "address": address is not None, "ray_initialized": ray_initialized, "num_cpus": num_cpus is not None}

@@ -12,6 +12,7 @@ import numpy as np
 
 from ..categories import BY_NAME
 from ..errors import InputError
+from ..inputs import is_number
 from .iou import iou_3d
 from .nocs_iou import iou_3d_nocs
 from .pose_errors import Box, rotation_error_deg, symmetry_of, translation_error_cm
@@ -77,7 +78,7 @@ class PoseRecord:
              score: Any = 1.0) -> PoseRecord:
         """Validated record with read-only float64 arrays."""
         box = Box.make(R, t, size, name=f"{frame}#{object_id}")
-        if isinstance(score, bool) or not isinstance(score, (int, float, np.number)) or not math.isfinite(score):
+        if not is_number(score) or not math.isfinite(score):
             raise InputError(f"{frame}#{object_id}.score", f"expected a finite number, got {score!r}")
         return cls(str(frame), int(object_id), str(category), box.R, box.t, box.size, float(score))
 
