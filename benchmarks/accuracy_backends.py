@@ -1,7 +1,7 @@
 """Accuracy of each backend and precision against onnxruntime fp32 on a dataset with ground truth.
 
     python benchmarks/accuracy_backends.py ROOT [--models DIR] [--runtimes LIST] [--threads 2]
-        [--calibration CAL] [--json OUT]
+        [--calibration CAL] [--patches 64] [--json OUT]
 
 For every runtime (``backend-precision``, default onnxruntime-fp32, openvino-fp32, openvino-bf16):
 ``predict_dataset`` over ROOT (a ClearPose-layout root, set or scene), then the pose report of
@@ -52,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--runtimes", default=",".join(DEFAULT_RUNTIMES))
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--calibration", type=Path, help="frames that calibrate a missing int8 graph (default ROOT)")
+    p.add_argument("--patches", type=int, default=CALIBRATION_PATCHES, help="calibration patches (default 64)")
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
     from transnet_infer.models import default_model_dir, load_manifest
@@ -67,8 +68,8 @@ def main(argv: list[str] | None = None) -> int:
             cal = args.calibration or args.root
             folder8 = tmp / "models-int8"
             shutil.copytree(models, folder8)
-            feeds = calibration_feeds(cal, folder8, CALIBRATION_PATCHES, threads=args.threads)
-            add_int8_graph(folder8, feeds, {"data": cal.name, "patches": CALIBRATION_PATCHES,
+            feeds = calibration_feeds(cal, folder8, args.patches, threads=args.threads)
+            add_int8_graph(folder8, feeds, {"data": cal.name, "patches": args.patches,
                                             "command": "benchmarks/accuracy_backends.py"})
             folders |= {r: folder8 for r in runtimes if r.endswith("int8")}
         results = {r: measure(args.root, folders[r], r, args.threads, tmp) for r in runtimes}
