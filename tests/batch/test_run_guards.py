@@ -118,3 +118,12 @@ def test_ctrl_c_during_start_up_exits_130_without_a_traceback(clearpose, tmp_pat
     assert proc.returncode == 130, err[-2000:]
     assert "Traceback" not in err and "KeyboardInterrupt" not in err
     assert err.rstrip().endswith("interrupted") or "interrupted" in err.splitlines()[-1]
+
+
+def test_the_commands_bop_defaults_are_the_librarys():
+    from transnet_infer.batch.output import DEFAULT_BOP_DATASET, DEFAULT_BOP_METHOD, bop_csv_name
+    from transnet_infer.cli import build_parser
+
+    args = build_parser().parse_args(["predict", "in", "-o", "out"])
+    assert (args.bop_method, args.bop_dataset) == (DEFAULT_BOP_METHOD, DEFAULT_BOP_DATASET)
+    assert bop_csv_name() == "transnet_clearpose-test.csv"

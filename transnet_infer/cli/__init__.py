@@ -89,6 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vis", action="store_true", help="also draw boxes and axes: OUT/vis/<frame key>.png")
     p.add_argument("--bop", action="store_true",
                    help="also write OUT/METHOD_DATASET-test.csv (BOP results format) and OUT/bop_scene_ids.json")
+    # The defaults of batch/output.py (DEFAULT_BOP_*), written out: importing it would import numpy.
     p.add_argument("--bop-method", default="transnet", metavar="METHOD",
                    help="METHOD of the BOP file name, without '_' (default transnet)")
     p.add_argument("--bop-dataset", default="clearpose", metavar="DATASET",
