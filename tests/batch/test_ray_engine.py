@@ -7,6 +7,7 @@ which joins it with ``--address`` from a subprocess. The local engine's output i
 
 from __future__ import annotations
 
+import importlib.util
 import io
 import json
 import os
@@ -22,8 +23,10 @@ from pathlib import Path
 import cv2
 import pytest
 
-# Skipped without Ray; under CI the skip is a failure (tests/conftest.py).
-pytest.importorskip("ray", reason="needs the 'ray' extra: pip install '.[ray]'")
+# Skipped without Ray; under CI the skip is a failure (tests/conftest.py). Not importorskip: Ray
+# reads its environment when imported, and the engine sets it (loopback only) before importing.
+if importlib.util.find_spec("ray") is None:
+    pytest.skip("needs the 'ray' extra: pip install '.[ray]'", allow_module_level=True)
 
 from builders import make_clearpose
 from test_cli import load_jsonl, without_timings
