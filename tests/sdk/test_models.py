@@ -61,6 +61,8 @@ def test_missing_field_is_named(model_copy, field):
         (lambda d: d["depth_norm"].update(min_span=0.0), "depth_norm.min_span"),
         (lambda d: d.update(rgb_std=[0.2, 0.0, 0.2]), "rgb_std"),
         (lambda d: d.update(rgb_mean=[0.5, 0.5]), "rgb_mean"),
+        (lambda d: d.update(crop_scale=0.0), "crop_scale"),
+        (lambda d: d.update(min_crop_px=-1), "min_crop_px"),
         (lambda d: d["categories"][0].update(symmetry="none"), "SPEC category table"),
         (lambda d: d["categories"][2].update(mean_size=[0.1, -0.1, 0.1]), r"categories\[2\].mean_size"),
         (lambda d: d["stage1"].update(sha256="abc"), "stage1.sha256"),
