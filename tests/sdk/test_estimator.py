@@ -33,11 +33,6 @@ K = np.array([[150.0, 0.0, 80.0], [0.0, 150.0, 60.0], [0.0, 0.0, 1.0]])
 
 
 @pytest.fixture(scope="module")
-def est():
-    return Estimator()
-
-
-@pytest.fixture(scope="module")
 def frame():
     rng = np.random.default_rng(3)
     rgb = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)

@@ -5,17 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from transnet_infer import Estimator
 from transnet_infer.errors import InputError
 from transnet_infer.inputs import K_BOTTOM_ROW_TOLERANCE, check_int, check_intrinsics, is_integer, is_number
 
 H, W = 48, 64
 K = np.array([[60.0, 0.0, 32.0], [0.0, 60.0, 24.0], [0.0, 0.0, 1.0]])
-
-
-@pytest.fixture(scope="module")
-def est():
-    return Estimator()
 
 
 @pytest.fixture(scope="module")
