@@ -20,6 +20,8 @@ POINT_FEATURES = ("r", "g", "b", "depth", "nx", "ny", "nz", "rx", "ry", "rz")
 def sample_indices(valid, n: int, seed: int, key: int) -> np.ndarray:
     """Draw n flat pixel indices among the valid ones, reproducibly.
 
+    n and seed are used as given: the Estimator has checked them (``transnet_infer.inputs``).
+
     Parameters
     ----------
     valid : array_like of bool, e.g. (P, P)
@@ -30,8 +32,6 @@ def sample_indices(valid, n: int, seed: int, key: int) -> np.ndarray:
         Run seed (>= 0).
     key : int
         Instance key (>= 0): the object id, or the index in a mask stack.
-
-    The Estimator has checked n and seed (``transnet_infer.inputs``); they are used as given.
 
     Returns
     -------
@@ -79,6 +79,9 @@ def _gather(rgb, depth, normals, u, v, K, flat):
 def point_cloud(rgb_patch, depth_patch, normals, u, v, K, idx) -> tuple[np.ndarray, np.ndarray]:
     """Generalized point cloud of one patch at the given pixel indices.
 
+    The arrays are used as given (the Estimator builds them from checked inputs; so does
+    ``export/train/stage2.py``): shapes and indices are not re-checked.
+
     Parameters
     ----------
     rgb_patch : array_like, (P, P, 3), uint8
@@ -93,9 +96,6 @@ def point_cloud(rgb_patch, depth_patch, normals, u, v, K, idx) -> tuple[np.ndarr
         Intrinsics.
     idx : array_like of int, (n,)
         Flat indices into the patch (:func:`sample_indices`).
-
-    The arrays are used as given (the Estimator builds them from checked inputs; so does
-    ``export/train/stage2.py``): shapes and indices are not re-checked.
 
     Returns
     -------
