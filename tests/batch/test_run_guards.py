@@ -103,10 +103,13 @@ def test_ctrl_c_during_start_up_exits_130_without_a_traceback(clearpose, tmp_pat
     # -X importtime reports each import as it completes: the signal goes as soon as the command
     # has begun to import numpy, while opencv and onnxruntime are still to come. (Before the
     # command runs, Python's own start-up is not ours to quieten.)
+    # A shell starts background jobs with SIGINT ignored, and Python keeps an inherited SIG_IGN:
+    # the child gets the default disposition, as under a terminal, whatever ran these tests.
     proc = subprocess.Popen(
         [sys.executable, "-X", "importtime", "-m", "transnet_infer.cli", "predict", str(clearpose), "-o",
          str(tmp_path / "out"), "--no-progress"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     seen = []
     for line in proc.stderr:
         seen.append(line)
