@@ -350,7 +350,8 @@ def test_eval_of_the_ground_truth_is_perfect(clearpose, tmp_path, capsys):
     report = eval_json(clearpose, write_jsonl(tmp_path / "p.jsonl", truth_lines()), tmp_path)
     assert report["counts"] == {"bottle": 5, "water_cup": 5}
     assert all(v == 100.0 for v in report["mean"].values())
-    assert "| mean" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "| mean" in out and "Per axis" in out and "AUROC z_conf" in out
 
 
 def test_eval_of_a_known_perturbation(clearpose, tmp_path):
@@ -368,6 +369,10 @@ def test_eval_of_a_known_perturbation(clearpose, tmp_path):
     assert bottle["5deg2cm"] == 60.0 and bottle["3D75"] == 60.0
     assert report["mean"]["5cm"] == pytest.approx(70.0)
     assert report["failed_frames"] == [KEYS[3]]
+    # Per axis: the bottle's turn about its own z moves no axis it has; matched instances only.
+    axes = report["axes"]["per_category"]
+    assert axes["bottle"]["n"] == 3 and axes["water_cup"]["n"] == 4
+    assert axes["bottle"]["z_median_deg"] == pytest.approx(0.0, abs=1e-3) and axes["bottle"]["x_median_deg"] is None
 
 
 def test_eval_plots_and_json_to_stdout(clearpose, tmp_path, capsys):

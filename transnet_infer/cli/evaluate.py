@@ -19,6 +19,7 @@ from ..errors import EXIT_OK, EXIT_USAGE, TransNetError
 
 def _text(result: dict[str, Any]) -> str:
     from .. import evaluation as metrics
+    from ..evaluation.axes import format_axis_report
 
     report = result["report"]
     exact = [k for k in metrics.METRIC_KEYS if not k.endswith("_nocs")]
@@ -39,6 +40,10 @@ def _text(result: dict[str, Any]) -> str:
         _ap_table(report, exact),
         "",
         _ap_table(report, nocs),
+        "",
+        "Per axis (matched instances; x of two_fold categories up to x or -x, none for axial ones) and how "
+        "well the confidences rank the errors (AUROC: 0.5 chance, 1 perfect):",
+        format_axis_report(result["axes"]),
     ]
     return "\n".join(parts)
 
@@ -61,8 +66,8 @@ def run_eval(input_path: Path, pred_path: Path, json_to: str | None = None, plot
         table_stream = sys.stderr if json_to == "-" else sys.stdout
         print(_text(result), file=table_stream)
         if json_to is not None:
-            summary = {k: v for k, v in result.items() if k != "report"}
-            text = json.dumps({**summary, **result["report"].to_dict()}, indent=1)
+            summary = {k: v for k, v in result.items() if k not in ("report", "axes")}
+            text = json.dumps({**summary, **result["report"].to_dict(), "axes": result["axes"].to_dict()}, indent=1)
             if json_to == "-":
                 print(text)
             else:

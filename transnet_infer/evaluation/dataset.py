@@ -17,6 +17,7 @@ import numpy as np
 
 from ..errors import DatasetError, InputError
 from ..io.sources import InputSource
+from .axes import axis_instances, axis_report
 from .report import evaluate_poses, records_from_predictions
 
 
@@ -61,7 +62,8 @@ def ground_truth(input: Path | InputSource) -> tuple[list[str], list[dict[str, A
 
 
 def evaluation(input_path: Path, pred_path: Path) -> dict[str, Any]:
-    """The report (PoseReport) and the frame bookkeeping of one evaluation.
+    """The report (PoseReport), the per-axis report (AxisReport) and the frame bookkeeping of
+    one evaluation.
 
     Raises
     ------
@@ -82,6 +84,7 @@ def evaluation(input_path: Path, pred_path: Path) -> dict[str, Any]:
     report = evaluate_poses(truth, records_from_predictions(lines))
     return {
         "report": report,
+        "axes": axis_report(axis_instances(truth, lines)),
         "frames": len(keys),
         "failed_frames": [r["frame"] for r in lines if "error" in r],
         "missing_frames": [k for k in keys if k not in seen],
