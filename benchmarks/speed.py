@@ -541,14 +541,23 @@ def construct_times(make: Callable[[], object], runs: int = 3) -> dict[str, floa
 
 
 def batch_root(root: Path, scenes: int) -> Path:
-    """A ClearPose-layout root of ``scenes`` links to the example scene (3 frames each)."""
+    """A ClearPose-layout root of ``scenes`` copies of the example scene (3 frames each).
+
+    Each copy is a real folder of hard links (copies where links fail): the input walker folds
+    symbolic links to one folder together as aliases, which would leave one scene.
+    """
     root.mkdir(parents=True)
     for name in ("objects.csv", "model"):
         (root / name).symlink_to(EXAMPLE / name)
-    scene = next((EXAMPLE / "test").iterdir())
+    source = next((EXAMPLE / "test").iterdir())
     for i in range(scenes):
-        (root / "test" / f"scene_{i:05d}").parent.mkdir(exist_ok=True)
-        (root / "test" / f"scene_{i:05d}").symlink_to(scene, target_is_directory=True)
+        scene = root / "test" / f"scene_{i:05d}"
+        scene.mkdir(parents=True)
+        for file in source.iterdir():
+            try:
+                os.link(file, scene / file.name)
+            except OSError:  # another file system, or no hard links there
+                shutil.copy2(file, scene / file.name)
     return root
 
 

@@ -430,7 +430,8 @@ def test_eval_reports_average_precision_beside_the_percentages(clearpose, tmp_pa
 def test_info_lists_versions_hashes_and_providers(capsys):
     assert main(["info", "--json", *MODEL_ARGS]) == 0
     info = json.loads(capsys.readouterr().out)
-    assert set(info["versions"]) == {"transnet-infer", "python", "numpy", "opencv", "onnxruntime"}
+    # openvino: the installed version of the optional backend, or "not installed".
+    assert set(info["versions"]) == {"transnet-infer", "python", "numpy", "opencv", "onnxruntime", "openvino"}
     assert [f["file"] for f in info["files"]][0] == "manifest.json"
     assert all(f["sha256"] == f["expected"] for f in info["files"][1:])
     assert info["providers"]["active"] == ["CPUExecutionProvider"]
