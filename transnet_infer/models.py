@@ -1,4 +1,8 @@
-"""Model folders: the manifest, hash and graph checks, and the one place that builds sessions.
+"""Model folders: the manifest, hash and graph checks, and the one place that compiles the graphs.
+
+``ModelSet`` reads each graph, checks its hash, and hands the same bytes to a backend
+(``transnet_infer.backends``: onnxruntime, or OpenVINO when asked for); the interface and metadata
+checks below apply to whatever backend compiled it.
 
 A model folder holds ``manifest.json`` and the two graphs it names (docs/ARCHITECTURE.md). The
 manifest is the single source of every constant that describes a model (patch size, point
