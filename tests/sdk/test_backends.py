@@ -13,7 +13,7 @@ import sys
 
 import numpy as np
 import pytest
-from backends import BACKENDS, RUNTIMES
+from backends import BACKENDS, RUNTIMES, SKIP_OPENVINO
 
 from transnet_infer import Estimator, InputError, ModelError, backends
 from transnet_infer.cli.info import gather
@@ -146,3 +146,27 @@ def test_info_reports_cpu_pairs_and_what_runs():
 def test_info_names_a_pair_that_cannot_run():
     info = gather(None, None, backend="onnxruntime", precision="bf16")
     assert info["runtime"] is None and info["problems"] and info["problems"][0].startswith("precision:")
+
+
+@SKIP_OPENVINO
+def test_openvino_compiles_each_shape_once_and_keeps_a_bounded_number(monkeypatch):
+    from transnet_infer.backends import openvino
+
+    monkeypatch.setattr(openvino, "MAX_SHAPES", 3)
+    est = Estimator(threads=1, backend="openvino", precision="fp32")
+    graph = est._models._graphs["stage1"]
+    assert len(graph._shapes) == 1  # one instance, compiled when loaded
+    first = est.estimate(*frame(0, 2))
+    compiled = graph._compiled_for({"rgb": (2, 3, 128, 128), "depth": (2, 1, 128, 128)})
+    again = est.estimate(*frame(0, 2))  # the same compiled model: the same answers, bit for bit
+    assert all(np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t) for a, b in
+               zip(again.instances, first.instances, strict=True))
+    assert graph._compiled_for({"rgb": (2, 3, 128, 128), "depth": (2, 1, 128, 128)}) is compiled
+    for n in (3, 4, 5):
+        est.estimate(*frame(n, n))
+    assert len(graph._shapes) == 3  # the least recently used shapes were dropped
+    assert ((("depth", (2, 1, 128, 128)), ("rgb", (2, 3, 128, 128)))) not in graph._shapes
+    # A static-shape compile answers as the dynamic graph does (the agreement test's tolerance).
+    ref = Estimator(threads=1)
+    for a, b in zip(ref.estimate(*frame(0, 2)).instances, first.instances, strict=True):
+        assert np.abs(a.t - b.t).max() < 1e-5 and a.R[:, 2] @ b.R[:, 2] > 1 - 1e-6

@@ -7,6 +7,7 @@ so the default runtime never loads it.
 from __future__ import annotations
 
 import threading
+from collections import OrderedDict
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
@@ -22,6 +23,9 @@ except ImportError as exc:
     raise MissingDependencyError("openvino", "openvino", "backend='openvino'") from exc
 
 DEVICE = "CPU"
+# Compiled shapes kept per graph (least recently used dropped first): a frame's instance count
+# picks the shape, so a few cover a robot's scenes and a batch run's chunks.
+MAX_SHAPES = 16
 _HINTS = {"fp32": "f32", "bf16": "bf16"}
 _NAMES = {"f32": "fp32", "bf16": "bf16", "f16": "fp16"}
 _core: ov.Core | None = None
@@ -54,12 +58,40 @@ def _tensors(ports) -> tuple[TensorInfo, ...]:
     )
 
 
-class OpenVINOGraph:
-    """One graph compiled for the CPU, with a pool of infer requests.
+class _Compiled:
+    """One compiled model and its pool of infer requests.
 
     An infer request holds its own input and output buffers, so a thread takes one from the pool
     for the duration of a call; the pool grows only to the number of threads that ever ran at
     once, which bounds its memory.
+    """
+
+    def __init__(self, compiled):
+        self.compiled = compiled
+        self.ports = list(compiled.outputs)
+        self._idle: list = []
+        self._lock = threading.Lock()
+
+    @contextmanager
+    def request(self) -> Iterator:
+        with self._lock:
+            req = self._idle.pop() if self._idle else None
+        if req is None:
+            req = self.compiled.create_infer_request()
+        try:
+            yield req
+        finally:
+            with self._lock:
+                self._idle.append(req)
+
+
+class OpenVINOGraph:
+    """One graph for the CPU, compiled once per input shape that it is called with.
+
+    The graphs have dynamic batch and point axes; OpenVINO's kernels for a static shape are
+    faster (stage 1 in bf16: about 1.4x, docs/PERFORMANCE.md), so each shape met is compiled
+    with its axes fixed, on first use, and kept (at most ``MAX_SHAPES``). Every call of a shape
+    runs the same compiled model, so answers are bit-identical whichever thread asks.
     """
 
     def __init__(self, data: bytes, path: Path, compute: str, threads: int | None):
@@ -74,46 +106,51 @@ class OpenVINOGraph:
         # ONNX metadata_props land in the model's runtime info under "framework".
         keys = list(model.get_rt_info()["framework"]) if model.has_rt_info("framework") else []
         self.metadata: Mapping[str, str] = {k: model.get_rt_info(["framework", k]).astype(str) for k in keys}
-        config = {
+        self._config = {
             # Explicit also for fp32: on a CPU with bf16, OpenVINO's default is bf16.
             "INFERENCE_PRECISION_HINT": _HINTS[compute],
             "PERFORMANCE_HINT": "LATENCY",
-            # One stream: one copy of the graph, the same kernels for every call, hence bit-identical
-            # answers whichever thread asks.
+            # One stream: one copy of the graph, the same kernels for every call.
             "NUM_STREAMS": "1",
         }
         if threads is not None:
-            config["INFERENCE_NUM_THREADS"] = threads
-        try:
-            self._compiled = c.compile_model(model, DEVICE, config)
-        except Exception as e:
-            raise ModelError(path, f"OpenVINO cannot compile the graph: {e}") from e
-        hint = self._compiled.get_property("INFERENCE_PRECISION_HINT")
+            self._config["INFERENCE_NUM_THREADS"] = threads
+        self._model, self._path = model, path
+        self._shapes: OrderedDict[tuple, _Compiled] = OrderedDict()
+        self._shapes_lock = threading.Lock()
+        # One instance of the manifest's shape (dynamic axes at 1) now: a graph that does not
+        # compile is refused when the models are loaded, not at the first frame.
+        first = self._compiled_for({i.name: tuple(1 if d < 0 else d for d in i.shape) for i in self.inputs})
+        hint = first.compiled.get_property("INFERENCE_PRECISION_HINT")
         self.precision = _NAMES.get(hint.get_type_name(), hint.get_type_name())
         self.device = f"{DEVICE} ({c.get_property(DEVICE, 'FULL_DEVICE_NAME')})"
         self._names = [o.name for o in self.outputs]
-        self._ports = list(self._compiled.outputs)
-        self._idle: list = []
-        self._lock = threading.Lock()
 
-    @contextmanager
-    def _request(self) -> Iterator:
-        with self._lock:
-            req = self._idle.pop() if self._idle else None
-        if req is None:
-            req = self._compiled.create_infer_request()
-        try:
-            yield req
-        finally:
-            with self._lock:
-                self._idle.append(req)
+    def _compiled_for(self, shapes: Mapping[str, tuple[int, ...]]) -> _Compiled:
+        key = tuple(sorted(shapes.items()))
+        with self._shapes_lock:
+            found = self._shapes.get(key)
+            if found is not None:
+                self._shapes.move_to_end(key)
+                return found
+            model = self._model.clone()
+            try:
+                model.reshape({name: list(shape) for name, shape in shapes.items()})
+                found = _Compiled(core().compile_model(model, DEVICE, self._config))
+            except Exception as e:  # OpenVINO raises RuntimeError subclasses of its own
+                raise ModelError(self._path, f"OpenVINO cannot compile the graph for shapes {dict(shapes)}: {e}") from e
+            self._shapes[key] = found
+            if len(self._shapes) > MAX_SHAPES:
+                self._shapes.popitem(last=False)
+            return found
 
     def _call(self, part: dict[str, np.ndarray]) -> list[np.ndarray]:
-        with self._request() as req:
+        compiled = self._compiled_for({k: v.shape for k, v in part.items()})
+        with compiled.request() as req:
             # share_outputs=False (the default): the results are copies, valid after the request
             # goes back to the pool.
             result = req.infer(part, share_inputs=True)
-            return [result[p] for p in self._ports]
+            return [result[p] for p in compiled.ports]
 
     def run(self, feeds: Mapping[str, np.ndarray], chunk: int) -> dict[str, np.ndarray]:
         return run_chunked(self._call, self._names, feeds, chunk)
