@@ -89,7 +89,7 @@ class OpenVINOGraph:
     """One graph for the CPU, compiled once per input shape that it is called with.
 
     The graphs have dynamic batch and point axes; OpenVINO's kernels for a static shape are
-    faster (stage 1 in bf16: about 1.4x, docs/PERFORMANCE.md), so each shape met is compiled
+    faster (docs/PERFORMANCE.md, "Static shapes"), so each shape met is compiled
     with its axes fixed, on first use, and kept (at most ``MAX_SHAPES``). Every call of a shape
     runs the same compiled model, so answers are bit-identical whichever thread asks.
     """
