@@ -24,7 +24,6 @@ import argparse
 import io
 import json
 import os
-import shutil
 import statistics
 import subprocess
 import sys
@@ -36,30 +35,14 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+from example_scenes import EXAMPLE, EXAMPLE_SCENE, example_root  # noqa: E402
+
 from transnet_infer.batch import RayOptions, predict_dataset  # noqa: E402
 from transnet_infer.batch.output import PredictionsFile  # noqa: E402
 from transnet_infer.batch.ray import ray_session  # noqa: E402
 
-EXAMPLE = REPO / "examples" / "synthetic_scene"
-EXAMPLE_SCENE = EXAMPLE / "test" / "scene_00000"
 RAY_CPUS = 2
 BATCH_SIZE = 4
-
-
-def make_input(root: Path, scenes: int) -> Path:
-    """A ClearPose-layout root with ``scenes`` distinct scene folders, each the example scene's files."""
-    root.mkdir(parents=True)
-    (root / "objects.csv").symlink_to(EXAMPLE / "objects.csv")
-    (root / "model").symlink_to(EXAMPLE / "model", target_is_directory=True)
-    for i in range(scenes):
-        scene = root / "test" / f"scene_{i:05d}"
-        scene.mkdir(parents=True)
-        for file in EXAMPLE_SCENE.iterdir():
-            try:
-                os.link(file, scene / file.name)
-            except OSError:  # another file system, or no hard links there
-                shutil.copy2(file, scene / file.name)
-    return root
 
 
 def timed(run: Callable[[], int]) -> float:
@@ -129,8 +112,8 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory(prefix="transnet-scaling-") as tmp:
         tmp = Path(tmp)
-        data = make_input(tmp / "data", args.scenes)
-        small = make_input(tmp / "small", args.small_scenes)
+        data = example_root(tmp / "data", args.scenes)
+        small = example_root(tmp / "small", args.small_scenes)
         n_large, n_small = 3 * args.scenes, 3 * args.small_scenes
         samples: dict[str, list[float]] = {}
 

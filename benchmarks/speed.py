@@ -68,6 +68,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+from example_scenes import example_root  # noqa: E402
+
 from transnet_infer.models import load_manifest  # noqa: E402
 
 EXAMPLE = REPO / "examples" / "synthetic_scene"
@@ -540,27 +542,6 @@ def construct_times(make: Callable[[], object], runs: int = 3) -> dict[str, floa
     return summary(values)
 
 
-def batch_root(root: Path, scenes: int) -> Path:
-    """A ClearPose-layout root of ``scenes`` copies of the example scene (3 frames each).
-
-    Each copy is a real folder of hard links (copies where links fail): the input walker folds
-    symbolic links to one folder together as aliases, which would leave one scene.
-    """
-    root.mkdir(parents=True)
-    for name in ("objects.csv", "model"):
-        (root / name).symlink_to(EXAMPLE / name)
-    source = next((EXAMPLE / "test").iterdir())
-    for i in range(scenes):
-        scene = root / "test" / f"scene_{i:05d}"
-        scene.mkdir(parents=True)
-        for file in source.iterdir():
-            try:
-                os.link(file, scene / file.name)
-            except OSError:  # another file system, or no hard links there
-                shutil.copy2(file, scene / file.name)
-    return root
-
-
 def predict_configs(threads: int) -> list[tuple[int, int]]:
     """(workers, threads per worker) to run: one worker at 1 thread and at all of them, and the
     cores split among two workers (the 2-worker speed-up is over the 1-thread single worker)."""
@@ -571,7 +552,7 @@ def predict_configs(threads: int) -> list[tuple[int, int]]:
 def predict_rates(models: Path, pipeline: str, scenes: int, configs: Sequence[tuple[int, int]],
                   tmp: Path) -> dict[str, dict[str, float]]:
     """``transnet-infer predict`` frames/s for each (workers, threads): its own summary and the wall clock."""
-    root = batch_root(tmp / "batch", scenes)
+    root = example_root(tmp / "batch", scenes)
     out = {}
     for w, t in configs:
         cmd = [sys.executable, "-m", "transnet_infer.cli", "predict", str(root), "-o", str(tmp / f"out{w}x{t}"),
