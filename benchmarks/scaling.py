@@ -35,8 +35,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from example_scenes import EXAMPLE, EXAMPLE_SCENE, example_root  # noqa: E402
-
+from benchmarks.example_scenes import EXAMPLE, EXAMPLE_SCENE, example_root  # noqa: E402
 from transnet_infer.batch import RayOptions, predict_dataset  # noqa: E402
 from transnet_infer.batch.output import PredictionsFile  # noqa: E402
 from transnet_infer.batch.ray import ray_session  # noqa: E402

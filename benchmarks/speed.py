@@ -68,8 +68,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from example_scenes import example_root  # noqa: E402
-
+from benchmarks.example_scenes import example_root  # noqa: E402
 from transnet_infer.models import load_manifest  # noqa: E402
 
 EXAMPLE = REPO / "examples" / "synthetic_scene"
