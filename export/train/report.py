@@ -138,7 +138,7 @@ def summarize(records: list[dict[str, Any]], configs: tuple[Config, ...]):
         preds = [{"frame": r["frame"], **o} for r in records for o in r["predictions"][c.name]]
         reports[c.name] = evaluate_poses(gt, preds)
         lines = [{"frame": r["frame"], "objects": r["predictions"][c.name]} for r in records]
-        axes[c.name] = axis_report(axis_instances(truth, lines))
+        axes[c.name] = axis_report(axis_instances(truth, lines, reports[c.name]))
     pixels = {}
     for name, _, scored in PIXEL_SETS:
         if not records or name not in records[0]["pixels"]:

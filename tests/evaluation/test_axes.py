@@ -11,7 +11,7 @@ from builders import rot_x
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from transnet_infer.evaluation import rotation_error_deg
+from transnet_infer.evaluation import evaluate_poses, records_from_predictions, rotation_error_deg
 from transnet_infer.evaluation.axes import (
     AxisInstance,
     auroc,
@@ -75,13 +75,16 @@ def test_report_per_category_and_confidences_that_rank_perfectly():
     R = np.eye(3)
     truth, objects = [], []
     for i, (deg, conf) in enumerate([(2.0, 0.9), (4.0, 0.8), (30.0, 0.2), (50.0, 0.1)]):
-        truth.append({"frame": "f", "object_id": i, "category": "container", "R": R, "t": [0, 0, 1]})
+        truth.append({"frame": "f", "object_id": i, "category": "container", "R": R, "t": [0, 0, 1],
+                      "size": [0.1, 0.1, 0.1]})
         objects.append({"object_id": i, "category": "container", "R": rot_z(math.radians(deg)).tolist(),
-                        "t": [0, 0, 1], "z_confidence": 0.95, "x_confidence": conf})
-    truth.append({"frame": "f", "object_id": 9, "category": "bottle", "R": R, "t": [0, 0, 1]})
+                        "t": [0, 0, 1], "size": [0.1, 0.1, 0.1], "z_confidence": 0.95, "x_confidence": conf})
+    truth.append({"frame": "f", "object_id": 9, "category": "bottle", "R": R, "t": [0, 0, 1], "size": [0.1, 0.1, 0.2]})
     objects.append({"object_id": 9, "category": "water_cup", "R": R.tolist(), "t": [0, 0, 1],
-                    "z_confidence": 1.0, "x_confidence": 1.0})  # another category: not matched
-    items = axis_instances(truth, [{"frame": "f", "objects": objects}])
+                    "size": [0.1, 0.1, 0.1], "z_confidence": 1.0, "x_confidence": 1.0})  # another category
+    lines = [{"frame": "f", "objects": objects}]
+    report = evaluate_poses(truth, records_from_predictions(lines))
+    items = axis_instances(truth, lines, report)
     assert [i.category for i in items] == ["container"] * 4
     assert items[2].confidence == pytest.approx(0.2)
     report = axis_report(items)

@@ -19,7 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from .pose_errors import rotation_error_deg, symmetry_of, translation_error_cm
+from .pose_errors import symmetry_of
+from .report import PoseReport
 from .tables import markdown_table
 
 # The thresholds the confidences are scored against: an axis within 10 degrees, and the whole
@@ -66,17 +67,9 @@ def auroc(scores: Sequence[float], positives: Sequence[bool]) -> float:
     n_pos, n_neg = int(pos.sum()), int((~pos).sum())
     if n_pos == 0 or n_neg == 0:
         return math.nan
-    # Mann-Whitney: mean rank of the positives, ties given their average rank.
-    order = np.argsort(s, kind="mergesort")
-    ranks = np.empty(len(s), dtype=np.float64)
-    sorted_s = s[order]
-    start = 0
-    while start < len(s):
-        stop = start + 1
-        while stop < len(s) and sorted_s[stop] == sorted_s[start]:
-            stop += 1
-        ranks[order[start:stop]] = 0.5 * (start + stop - 1) + 1.0
-        start = stop
+    # Mann-Whitney: mean rank of the positives, ties given their group's average (1-based) rank.
+    _, group, counts = np.unique(s, return_inverse=True, return_counts=True)
+    ranks = (np.cumsum(counts) - (counts - 1) / 2.0)[group]
     return float((ranks[pos].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg))
 
 
@@ -136,21 +129,25 @@ def _summary(items: Sequence[AxisInstance]) -> dict[str, float]:
     }
 
 
-def axis_instances(truth: Iterable[Mapping[str, Any]], lines: Iterable[Mapping[str, Any]]) -> list[AxisInstance]:
-    """The matched instances of ground truth ``truth`` (dicts with frame, object_id, category,
-    R, t) in the predictions ``lines`` (predictions.jsonl records whose objects carry
-    ``z_confidence`` and ``x_confidence``); a prediction of another category is not matched."""
+def axis_instances(truth: Iterable[Mapping[str, Any]], lines: Iterable[Mapping[str, Any]],
+                   report: PoseReport) -> list[AxisInstance]:
+    """The instances that ``report`` (the pose report of ``truth`` against ``lines``) matched,
+    with their axis errors and the predicted confidences.
+
+    ``truth``: dicts with frame, object_id, category and R; ``lines``: predictions.jsonl records
+    whose objects carry ``z_confidence`` and ``x_confidence``. The matching, the rotation and the
+    translation errors are the report's own, so the two tables count the same instances.
+    """
+    true_R = {(g["frame"], g["object_id"]): g["R"] for g in truth}
     predicted = {(r["frame"], o["object_id"]): o for r in lines for o in r.get("objects", ())}
     out = []
-    for g in truth:
-        o = predicted.get((g["frame"], g["object_id"]))
-        if o is None or o.get("category") != g["category"]:
+    for e in report.instances:
+        if not e.matched:
             continue
-        symmetry = symmetry_of(g["category"])
-        z, x = axis_errors_deg(g["R"], o["R"], symmetry)
-        out.append(AxisInstance(g["category"], z, x, rotation_error_deg(g["R"], o["R"], symmetry),
-                                translation_error_cm(g["t"], o["t"]), float(o.get("z_confidence", math.nan)),
-                                float(o.get("x_confidence", math.nan))))
+        o = predicted[(e.frame, e.object_id)]
+        z, x = axis_errors_deg(true_R[(e.frame, e.object_id)], o["R"], symmetry_of(e.category))
+        out.append(AxisInstance(e.category, z, x, e.rotation_deg, e.translation_cm,
+                                float(o.get("z_confidence", math.nan)), float(o.get("x_confidence", math.nan))))
     return out
 
 

@@ -84,7 +84,7 @@ def evaluation(input_path: Path, pred_path: Path) -> dict[str, Any]:
     report = evaluate_poses(truth, records_from_predictions(lines))
     return {
         "report": report,
-        "axes": axis_report(axis_instances(truth, lines)),
+        "axes": axis_report(axis_instances(truth, lines, report)),
         "frames": len(keys),
         "failed_frames": [r["frame"] for r in lines if "error" in r],
         "missing_frames": [k for k in keys if k not in seen],
