@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from builders import rot_x
+from builders import quaternion_matrix, rot_x
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -25,17 +25,10 @@ from transnet_infer.geometry import rot_z
 quaternions = st.lists(st.floats(-1.0, 1.0), min_size=4, max_size=4).filter(lambda q: np.linalg.norm(q) > 0.2)
 
 
-def _matrix(q) -> np.ndarray:
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-
-
 @settings(max_examples=40, deadline=None)
 @given(quaternions, st.floats(0.0, math.pi))
 def test_a_turn_about_z_moves_x_only_and_a_turn_about_x_moves_z_only(q, a):
-    R = _matrix(q)
+    R = quaternion_matrix(q)
     deg = math.degrees(a)
     z, x = axis_errors_deg(R, R @ rot_z(a), "none")
     assert z == pytest.approx(0.0, abs=1e-5) and x == pytest.approx(deg, abs=1e-5)
@@ -48,7 +41,7 @@ def test_a_turn_about_z_moves_x_only_and_a_turn_about_x_moves_z_only(q, a):
 @settings(max_examples=40, deadline=None)
 @given(quaternions, quaternions)
 def test_no_axis_error_exceeds_the_geodesic_rotation_error(q1, q2):
-    R1, R2 = _matrix(q1), _matrix(q2)
+    R1, R2 = quaternion_matrix(q1), quaternion_matrix(q2)
     z, x = axis_errors_deg(R1, R2, "none")
     geodesic = rotation_error_deg(R1, R2, "none")
     assert z <= geodesic + 1e-6 and x <= geodesic + 1e-6
