@@ -31,6 +31,7 @@ _HELP = {
     "stage2_views": "augmented crops per training instance precomputed for stage 2",
     "features": f"stage-2 point features: {', '.join(FEATURE_SETS)}",
     "stage2_net": 'PointformerNet arguments as JSON, e.g. \'{"dim": 64}\'',
+    "stage1_init": "model folder (ONNX) or stage1.pt to fine-tune both stage-1 nets from (default: fresh weights)",
     "stage2_init": "stage2.pt of an earlier run to fine-tune from (default: fresh weights)",
     "stage2_inputs": "what stage 2 trains on: stage 1's depth and normals, or the ground truth (the paper's Table 6)",
     "stage2_input_norm": "point features as the graph gets them (none) or normalised per instance in the graph",
@@ -66,7 +67,7 @@ def _parser() -> argparse.ArgumentParser:
             p.add_argument(flag, choices=PRECISIONS, default=None, help=help_text)
         elif f.name == "augment":
             p.add_argument(flag, type=lambda s: bool(int(s)), default=None, help=help_text)
-        elif f.name in ("data_root", "stage2_init"):
+        elif f.name in ("data_root", "stage1_init", "stage2_init"):
             p.add_argument(flag, type=str, default=None, help=help_text)
         elif f.name in ("depth_width", "normals_width"):
             p.add_argument(flag, type=int, default=None, help=help_text)

@@ -115,6 +115,7 @@ class RecipeConfig:
     depth_width: int | None = None
     normals_width: int | None = None
     stage2_net: Mapping[str, int] | None = None
+    stage1_init: str | None = None
     stage2_init: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
@@ -281,7 +282,7 @@ def _stage1_settings(c: RecipeConfig, net: str) -> s1.Stage1Settings:
     prefix = "depth" if net == "depth" else "normals"
     return replace(s1.DEFAULTS[net], epochs=getattr(c, f"{prefix}_epochs"), batch_size=getattr(c, f"{prefix}_batch"),
                    lr=getattr(c, f"{prefix}_lr"), width=getattr(c, f"{prefix}_width"), seed=c.seed,
-                   checkpoint_every=c.checkpoint_every, precision=c.precision)
+                   checkpoint_every=c.checkpoint_every, precision=c.precision, init=c.stage1_init)
 
 
 def step_stage1(run: Run, budget: Budget, stop: StopFlag, max_steps: int | None = None,

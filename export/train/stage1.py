@@ -21,7 +21,7 @@ from torch import nn
 
 from export.losses import DEPTH_SMOOTH_WEIGHT, depth_loss, normal_loss
 from export.nets import DepthNet, NormalNet, Stage1Net
-from export.to_onnx import save_checkpoint
+from export.to_onnx import load_checkpoint, save_checkpoint
 from export.train.data import NormConstants, Patch, PatchDataset, stage1_batch
 from export.train.loop import (
     DONE_FILE,
@@ -68,6 +68,11 @@ class Stage1Settings:
         Steps between checkpoints.
     precision : {"fp32", "bf16"}
         Arithmetic of the forward passes (``export.train.loop.LoopSpec``).
+    init : str or None
+        Trained weights to fine-tune from: a model folder (its ONNX graphs, read back by
+        ``export.nets.nets_from_onnx``) or a ``stage1.pt``; None starts from fresh weights.
+        The net then keeps the init's architecture (``width`` must be None or match), and its
+        BatchNorms keep their statistics (see :class:`FrozenStatistics`).
     """
 
     net: str
@@ -82,6 +87,7 @@ class Stage1Settings:
     seed: int = 0
     checkpoint_every: int = 200
     precision: str = "fp32"
+    init: str | None = None
 
     def __post_init__(self):
         if self.net not in NETS:
@@ -96,11 +102,63 @@ DEFAULTS: Mapping[str, Stage1Settings] = {
 }
 
 
+class FrozenStatistics(nn.Module):
+    """A net whose BatchNorms stay in eval mode while the rest trains.
+
+    Fine-tuning starts from weights read back from ONNX graphs, where every BatchNorm was folded
+    into its convolution (statistics: mean 0, variance 1 - eps). Batch statistics in train mode
+    would re-normalise those folded outputs and break the trained function at the first step;
+    kept in eval mode, each BatchNorm is the identity plus its (trained) shift.
+    """
+
+    def __init__(self, net: nn.Module):
+        super().__init__()
+        self.net = net
+        self.config = net.config
+
+    def train(self, mode: bool = True) -> FrozenStatistics:
+        super().train(mode)
+        for m in self.net.modules():
+            if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                m.eval()
+        return self
+
+    def forward(self, *args: torch.Tensor) -> torch.Tensor:
+        return self.net(*args)
+
+
+def _init_net(settings: Stage1Settings) -> nn.Module:
+    """The ``settings.net`` part of the stage-1 weights at ``settings.init``."""
+    path = Path(settings.init).expanduser()
+    try:
+        if path.is_dir():
+            from export.nets.from_onnx import nets_from_onnx
+
+            stage1 = nets_from_onnx(path)[0]
+        else:
+            stage1 = load_checkpoint(path, "stage1")[0]
+    except (OSError, ValueError, KeyError, RuntimeError) as exc:
+        raise InputError("init", f"{path}: cannot read stage-1 weights to fine-tune from: {exc}") from exc
+    net = stage1.depth_net if settings.net == "depth" else stage1.normal_net
+    if settings.width is not None and net.config.get("width") != settings.width:
+        raise InputError("init", f"{path} holds a {settings.net} net of width {net.config.get('width')}, "
+                                 f"this training asks for width {settings.width}")
+    return net
+
+
 def build_net(settings: Stage1Settings) -> nn.Module:
-    """A freshly initialised net (``torch.manual_seed(settings.seed)`` first: reproducible)."""
+    """The net to train: fresh weights (``torch.manual_seed(settings.seed)`` first: reproducible),
+    or those of ``settings.init`` with frozen BatchNorm statistics."""
     torch.manual_seed(settings.seed)
+    if settings.init is not None:
+        return FrozenStatistics(_init_net(settings))
     kwargs = {} if settings.width is None else {"width": settings.width}
     return DepthNet(**kwargs) if settings.net == "depth" else NormalNet(**kwargs)
+
+
+def trained_net(net: nn.Module) -> nn.Module:
+    """The DepthNet or NormalNet inside what :func:`build_net` returned."""
+    return net.net if isinstance(net, FrozenStatistics) else net
 
 
 def build_optimizer(net: nn.Module, settings: Stage1Settings, total_steps: int):
@@ -181,6 +239,7 @@ def train_stage1(
     outcome = run_loop(out_dir, net, optimizer, scheduler, len(dataset), make_batch, loss_fn, spec, budget,
                        max_steps=max_steps, stop=stop)
     if outcome.finished:
+        net = trained_net(net)
         atomic_torch_save({"format": NET_FORMAT, "net": settings.net, "config": net.config,
                            "state_dict": net.state_dict()}, out_dir / NET_FILE)
         atomic_write_json(out_dir / DONE_FILE, {"step": outcome.step, "settings": asdict(settings)})

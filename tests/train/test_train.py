@@ -33,9 +33,10 @@ from export.train.data import (  # noqa: E402
 )
 from export.train.loop import Budget, read_log, resume_records  # noqa: E402
 from transnet_infer.categories import CATEGORIES  # noqa: E402
-from transnet_infer.errors import InputError  # noqa: E402
+from transnet_infer.errors import InputError, ModelError  # noqa: E402
 from transnet_infer.evaluation.plots import CURVES  # noqa: E402
 from transnet_infer.io import ClearPoseDataset, category_mean_sizes  # noqa: E402
+from transnet_infer.models import ModelSet, default_model_dir  # noqa: E402
 from transnet_infer.pipeline.crop import box_from_mask, crop_instance  # noqa: E402
 
 P = 32
@@ -211,6 +212,41 @@ def test_resume_after_a_crash_repeats_the_same_losses(tiny, tmp_path):
     s1.train_stage1(tmp_path / "x", ds, settings, NormConstants(), Budget(None), {"test": 1}, max_steps=1)
     with pytest.raises(InputError, match="other settings"):
         s1.train_stage1(tmp_path / "x", ds, replace(settings, lr=5e-4), NormConstants(), Budget(None), {"test": 1})
+
+
+@pytest.mark.parametrize("net", s1.NETS)
+def test_fine_tuning_starts_from_the_shipped_function_in_train_mode(net):
+    settings = replace(s1.DEFAULTS[net], init=str(default_model_dir()))
+    model = s1.build_net(settings).train()
+    rng = np.random.default_rng(3)
+    rgb = rng.standard_normal((2, 3, 128, 128)).astype(np.float32)
+    depth = rng.uniform(0.1, 0.9, (2, 1, 128, 128)).astype(np.float32)
+    outputs = ModelSet(threads=1).run("stage1", {"rgb": rgb, "depth": depth}, 16)
+    ref = outputs["depth_out" if net == "depth" else "normals"]
+    args = (torch.from_numpy(rgb), torch.from_numpy(depth))[:2 if net == "depth" else 1]
+    with torch.no_grad():
+        got = model(*args)
+        # What the frozen statistics prevent: the folded net in train mode re-normalises per batch.
+        drifted = s1.trained_net(model).train()(*args)
+    np.testing.assert_allclose(got.numpy(), ref, rtol=1e-4, atol=1e-4)
+    assert np.abs(drifted.numpy() - ref).max() > 1e-2
+
+
+def test_fine_tuning_trains_and_saves_a_plain_net(tiny, tmp_path):
+    _, windows = tiny
+    ds = PatchDataset(windows[:8], PatchGeometry(P), AugmentConfig.off(), seed=0)
+    settings = replace(s1.DEFAULTS["normals"], epochs=2, batch_size=4, init=str(default_model_dir()))
+    out = s1.train_stage1(tmp_path, ds, settings, NormConstants(), Budget(None), {"test": 1})
+    assert out.finished and out.step == 4
+    tuned = s1.load_net(tmp_path / s1.NET_FILE, "normals")
+    start = s1.trained_net(s1.build_net(settings)).state_dict()
+    assert tuned.config == NormalNet().config
+    moved = [k for k, v in tuned.state_dict().items() if not torch.equal(v, start[k])]
+    assert moved and not any("running" in k for k in moved), moved
+    with pytest.raises(InputError, match="width"):
+        s1.build_net(replace(settings, width=8))
+    with pytest.raises(ModelError, match="missing.pt: cannot read"):
+        s1.build_net(replace(settings, init=str(tmp_path / "missing.pt")))
 
 
 @pytest.fixture(scope="module")
