@@ -6,6 +6,7 @@ on their values); the two precisions alternate step by step, so that a change of
 touches both alike. Prints medians and the fp32 / bf16 ratio; ``--json OUT`` keeps every time.
 
     python benchmarks/train_step.py --threads 2 --steps 20
+    python benchmarks/train_step.py --threads 2 --case stage2 --case stage2-gcn   # the two embeddings
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from export.losses import Stage2Prediction, Stage2Target, depth_loss, normal_loss, stage2_loss  # noqa: E402
-from export.nets import DepthNet, NormalNet, PointformerNet  # noqa: E402
+from export.nets import STAGE2_NETS, DepthNet, NormalNet  # noqa: E402
 from export.train.loop import Bf16Forward  # noqa: E402
 from transnet_infer.categories import CATEGORIES  # noqa: E402
 
@@ -55,8 +56,8 @@ def _normals_case(batch: int, patch: int):
     return net, loss
 
 
-def _stage2_case(batch: int, points: int):
-    net = PointformerNet()
+def _stage2_case(batch: int, points: int, embedding: str = "pointformer"):
+    net = STAGE2_NETS[embedding]()
     g = torch.Generator().manual_seed(2)
     feats, xyz = torch.randn(batch, points, 10, generator=g), 0.05 * torch.randn(batch, points, 3, generator=g)
     cats = torch.randint(len(CATEGORIES), (batch,), generator=g)
@@ -72,9 +73,11 @@ def _stage2_case(batch: int, points: int):
     return net, loss
 
 
-CASES = {"depth net (B 8, P 128)": lambda: _depth_case(8, 128),
-         "normal net (B 8, P 128)": lambda: _normals_case(8, 128),
-         "stage 2 (B 16, N 512)": lambda: _stage2_case(16, 512)}
+# key: (table label, case)
+CASES = {"depth": ("depth net (B 8, P 128)", lambda: _depth_case(8, 128)),
+         "normals": ("normal net (B 8, P 128)", lambda: _normals_case(8, 128)),
+         "stage2": ("stage 2 (B 16, N 512)", lambda: _stage2_case(16, 512)),
+         "stage2-gcn": ("stage 2 3D-GCN (B 16, N 512)", lambda: _stage2_case(16, 512, "gcn"))}
 
 
 def _step(model: torch.nn.Module, forward: torch.nn.Module, loss_fn, optimizer) -> float:
@@ -91,7 +94,7 @@ def measure(name: str, steps: int, warmup: int) -> dict[str, list[float]]:
     times: dict[str, list[float]] = {"fp32": [], "bf16": []}
     runs = {}
     for precision in times:
-        net, loss_fn = CASES[name]()
+        net, loss_fn = CASES[name][1]()
         forward = Bf16Forward(net) if precision == "bf16" else net
         runs[precision] = (net, forward, loss_fn, torch.optim.AdamW(net.parameters(), lr=1e-4))
     for i in range(warmup + steps):
@@ -108,19 +111,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=15, help="timed steps per precision and net")
     p.add_argument("--warmup", type=int, default=3, help="untimed steps first")
     p.add_argument("--json", type=Path, help="write every time to this file")
+    p.add_argument("--case", choices=tuple(CASES), action="append", help="only this net (repeatable; default all)")
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {args.steps} steps, "
           f"bf16 supported by this CPU's oneDNN: {torch.backends.mkldnn.is_available()}")
-    print(f"| {'net':<24} | {'fp32 (s)':>9} | {'bf16 (s)':>9} | {'fp32 / bf16':>11} |")
-    print(f"|{'-' * 26}|{'-' * 10}:|{'-' * 10}:|{'-' * 12}:|")
+    print(f"| {'net':<28} | {'fp32 (s)':>9} | {'bf16 (s)':>9} | {'fp32 / bf16':>11} |")
+    print(f"|{'-' * 30}|{'-' * 10}:|{'-' * 10}:|{'-' * 12}:|")
     results = {}
-    for name in CASES:
+    for name in args.case or CASES:
         times = measure(name, args.steps, args.warmup)
         fp32, bf16 = statistics.median(times["fp32"]), statistics.median(times["bf16"])
-        results[name] = times
-        print(f"| {name:<24} | {fp32:>9.3f} | {bf16:>9.3f} | {fp32 / bf16:>10.2f}x |", flush=True)
+        label = CASES[name][0]
+        results[label] = times
+        print(f"| {label:<28} | {fp32:>9.3f} | {bf16:>9.3f} | {fp32 / bf16:>10.2f}x |", flush=True)
     if args.json:
         args.json.write_text(json.dumps(results, indent=1) + "\n")
     return 0

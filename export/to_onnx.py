@@ -42,8 +42,9 @@ from export.nets import (
     NormalNet,
     PointformerNet,
     Stage1Net,
+    stage2_from_config,
 )
-from export.nets.pointformer import NUM_POINT_FEATURES
+from export.nets.stage2 import NUM_POINT_FEATURES
 from transnet_infer.categories import CATEGORIES
 from transnet_infer.errors import InputError, ModelError, TransNetError
 from transnet_infer.models import FORMAT_VERSION, METADATA_MANIFEST_KEY, METADATA_STAGE_KEY, sha256_file
@@ -56,7 +57,7 @@ DEFAULT_RGB_STD = (0.229, 0.224, 0.225)
 DEFAULT_DEPTH_NORM: Mapping[str, float] = {"range_min": 0.1, "range_max": 3.0, "margin": 0.1, "min_span": 0.2}
 PROVENANCE_REQUIRED = ("trained", "data_seed", "data", "command")
 CHECKPOINT_FORMATS = {stage: f"transnet_infer.checkpoint.{stage}" for stage in ("stage1", "stage2")}
-_BUILDERS = {"stage1": Stage1Net.from_config, "stage2": PointformerNet.from_config}
+_BUILDERS = {"stage1": Stage1Net.from_config, "stage2": stage2_from_config}
 
 
 # An absolute POSIX path inside a provenance string: "/" at the start or after a space, "=", quote
@@ -211,8 +212,8 @@ def export_models(
         moved in only once all three exist, the manifest last, so a failed export leaves the
         folder as it was.
     stage1_module, stage2_module : nn.Module
-        ``Stage1Net`` and ``PointformerNet`` (or modules with the same signatures); exported in
-        eval mode, their training flag restored afterwards.
+        ``Stage1Net`` and a stage-2 net (``export.nets.Stage2Net``), or modules with the same
+        signatures; exported in eval mode, their training flag restored afterwards.
     patch_size, num_points : int
         P and the default N. P must be a multiple of ``stage1_module.size_multiple``.
     mean_sizes : mapping
@@ -351,7 +352,7 @@ def load_checkpoint(path: str | os.PathLike, stage: str) -> tuple[nn.Module, dic
     try:
         net = _BUILDERS[stage](ckpt["config"])
         net.load_state_dict(ckpt["state_dict"])
-    except (KeyError, TypeError, RuntimeError) as exc:
+    except (KeyError, TypeError, RuntimeError, InputError) as exc:
         raise ModelError(path, f"checkpoint does not rebuild a {stage} net: {exc}") from exc
     return net, dict(ckpt.get("provenance", {}))
 
