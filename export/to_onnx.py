@@ -444,7 +444,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             provenance = {
                 "trained": True, "data_seed": seed1,
                 "data": f"{train1.get('data', 'unrecorded')}; mean sizes from {sizes_from}",
-                "command": command, "training": {"stage1": train1, "stage2": train2},
+                "command": command, "stage2_embedding": stage2.embedding,
+                "training": {"stage1": train1, "stage2": train2},
             }
         manifest = export_models(
             args.out, stage1, stage2, patch_size=args.patch_size, num_points=args.num_points,

@@ -28,6 +28,7 @@ from onnx import numpy_helper
 from torch import nn
 
 from export.nets import DepthNet, NormalNet, PointformerNet, Stage1Net
+from transnet_infer.errors import ModelError
 
 
 def _graph(path: Path):
@@ -92,12 +93,17 @@ def nets_from_onnx(folder: str | Path) -> tuple[Stage1Net, PointformerNet]:
     """(stage 1, stage 2) torch nets in eval mode with the weights of the folder's fp32 graphs.
 
     The nets have the default widths (those of every shipped model); a graph of other widths
-    fails in ``load_state_dict`` with the names and shapes that disagree.
+    fails in ``load_state_dict`` with the names and shapes that disagree, and a stage 2 of another
+    embedding than the Pointformer (manifest ``provenance.stage2_embedding``) is refused.
     """
     from transnet_infer.models import load_manifest
 
     folder = Path(folder)
     m = load_manifest(folder)
+    embedding = m.provenance.get("stage2_embedding", "pointformer")
+    if embedding != "pointformer":
+        raise ModelError(folder / "manifest.json", f"stage 2 is a {embedding!r} net: only a Pointformer stage 2 "
+                                                   "is rebuilt from its graph")
     stage1, stage2 = Stage1Net(DepthNet(), NormalNet()), PointformerNet(num_categories=len(m.categories))
     for net, spec in ((stage1, m.stage1), (stage2, m.stage2)):
         net.load_state_dict(_state(net, folder / spec.file), strict=True)

@@ -14,6 +14,7 @@ import shlex
 import sys
 from dataclasses import fields
 
+from export.nets import STAGE2_NETS
 from export.train.loop import PRECISIONS, Budget
 from export.train.recipe import DEFAULT_RUN_DIR, STEPS, RecipeConfig, open_run, run_step
 from export.train.stage2 import FEATURE_SETS, INPUT_NORMS, STAGE2_INPUTS
@@ -30,7 +31,8 @@ _HELP = {
     "augment": "augmentations on (1) or off (0)", "depth_dropout": "probability of extra raw-depth holes",
     "stage2_views": "augmented crops per training instance precomputed for stage 2",
     "features": f"stage-2 point features: {', '.join(FEATURE_SETS)}",
-    "stage2_net": 'PointformerNet arguments as JSON, e.g. \'{"dim": 64}\'',
+    "embedding": "stage-2 point embedding: the Pointformer or a 3D-GCN (the paper's Table 2)",
+    "stage2_net": 'arguments of the embedding\'s net (PointformerNet or GCN3DNet) as JSON, e.g. \'{"dim": 64}\'',
     "stage1_init": "model folder (ONNX) or stage1.pt to fine-tune both stage-1 nets from (default: fresh weights)",
     "stage2_init": "stage2.pt of an earlier run to fine-tune from (default: fresh weights)",
     "stage2_inputs": "what stage 2 trains on: stage 1's depth and normals, or the ground truth (the paper's Table 6)",
@@ -59,6 +61,8 @@ def _parser() -> argparse.ArgumentParser:
             p.add_argument(flag, type=json.loads, default=None, help=help_text)
         elif f.name == "features":
             p.add_argument(flag, choices=tuple(FEATURE_SETS), default=None, help=help_text)
+        elif f.name == "embedding":
+            p.add_argument(flag, choices=tuple(STAGE2_NETS), default=None, help=help_text)
         elif f.name == "stage2_inputs":
             p.add_argument(flag, choices=STAGE2_INPUTS, default=None, help=help_text)
         elif f.name == "stage2_input_norm":

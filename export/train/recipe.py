@@ -15,8 +15,9 @@ budget. Layout of a run folder (docs/TRAINING.md)::
     models<suffix>/          stage1.onnx, stage2.onnx, manifest.json
     eval<suffix>/            predictions.jsonl, metrics.json
 
-The suffix names a stage-2 variant: ``_<features>`` for another feature set, ``_gt`` for a
-stage 2 trained on ground-truth depth and normals (``variant_suffix``).
+The suffix names a stage-2 variant: ``_<embedding>`` for another embedding than the
+Pointformer, ``_<features>`` for another feature set, ``_gt`` for a stage 2 trained on
+ground-truth depth and normals (``variant_suffix``).
 """
 
 from __future__ import annotations
@@ -109,12 +110,13 @@ class RecipeConfig:
     stage2_lr: float = 3e-4
     num_points: int = 512
     features: str = "full"
+    embedding: str = "pointformer"
     stage2_inputs: str = "estimated"
     stage2_input_norm: str = "none"
     # nets (None: the nets' default widths)
     depth_width: int | None = None
     normals_width: int | None = None
-    stage2_net: Mapping[str, int] | None = None
+    stage2_net: Mapping[str, Any] | None = None
     stage1_init: str | None = None
     stage2_init: str | None = None
 
@@ -147,9 +149,11 @@ class Run:
         return Path(self.config.data_root).expanduser() if self.config.data_root else self.dir / "data"
 
     def variant(self, name: str) -> Path:
-        """``<name>`` for the full feature set on stage 1's outputs; ``_<features>`` is added for
-        another feature set and ``_gt`` for a stage 2 trained on ground-truth depth and normals."""
-        return self.dir / (name + s2.variant_suffix(self.config.features, self.config.stage2_inputs))
+        """``<name>`` for the Pointformer on the full feature set and stage 1's outputs; ``_<embedding>``
+        is added for another embedding, ``_<features>`` for another feature set and ``_gt`` for a
+        stage 2 trained on ground-truth depth and normals."""
+        c = self.config
+        return self.dir / (name + s2.variant_suffix(c.features, c.stage2_inputs, c.embedding))
 
 
 def open_run(run_dir: str | os.PathLike, overrides: Mapping[str, Any], command: str) -> Run:
@@ -317,7 +321,8 @@ def step_stage1(run: Run, budget: Budget, stop: StopFlag, max_steps: int | None 
 
 def _stage2_settings(c: RecipeConfig) -> s2.Stage2Settings:
     return s2.Stage2Settings(epochs=c.stage2_epochs, batch_size=c.stage2_batch, lr=c.stage2_lr,
-                             num_points=c.num_points, features=c.features, net=c.stage2_net, seed=c.seed,
+                             num_points=c.num_points, features=c.features, embedding=c.embedding,
+                             net=c.stage2_net, seed=c.seed,
                              checkpoint_every=c.checkpoint_every, init=c.stage2_init, precision=c.precision,
                              input_norm=c.stage2_input_norm)
 
@@ -362,7 +367,7 @@ def step_export(run: Run, budget: Budget, stop: StopFlag) -> bool:
         # Data provenance is read afresh from the data root: checkpoints of older runs may lack it.
         provenance={"trained": True, "data_seed": _data_seed(run), "data": _data_description(run),
                     "command": run.command, "active_point_features": train2["active_features"],
-                    "stage2_inputs": c.stage2_inputs,
+                    "stage2_inputs": c.stage2_inputs, "stage2_embedding": train2.get("embedding", "pointformer"),
                     "training": {"stage1": train1, "stage2": train2}},
         crop_scale=c.crop_scale, min_crop_px=c.min_crop_px, rgb_mean=norm.rgb_mean, rgb_std=norm.rgb_std,
         depth_norm=norm.depth_norm(),
@@ -424,7 +429,8 @@ def run_step(step: str, run: Run, budget: Budget, max_steps: int | None = None,
     chain: tuple[str, ...] = (step,)
     if step == "all":
         # The report sets the variants beside the full features: a variant's run leaves it to that one.
-        main = run.config.features == "full" and run.config.stage2_inputs == "estimated"
+        main = (run.config.features == "full" and run.config.stage2_inputs == "estimated"
+                and run.config.embedding == "pointformer")
         chain = ("data", "stage1", "stage2", "export", "eval") + (("report",) if main else ())
     with StopFlag() as stop:
         for name in chain:

@@ -13,7 +13,9 @@
 
 Feature variants: ``FEATURE_SETS`` names the active point features; the others are multiplied
 by 0 inside ``MaskedStage2`` — at training and, because the wrapper is what gets exported, in
-the stage-2 graph too, so the runtime needs no change to run a variant.
+the stage-2 graph too, so the runtime needs no change to run a variant. The embedding
+(``Stage2Settings.embedding``, a key of ``export.nets.STAGE2_NETS``) is the net's own choice:
+the graph's inputs and outputs are the same for all.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ import torch
 from torch import nn
 
 from export.losses import Stage2Prediction, Stage2Target, stage2_loss
-from export.nets import PointformerNet
+from export.nets import STAGE2_NETS, Stage2Net
 from export.nets.point_inputs import NORMALIZED_DIM, InstanceNormalizedInputs
 from export.to_onnx import load_checkpoint, save_checkpoint
 from export.train.data import InstanceWindow, NormConstants, PatchDataset
@@ -79,11 +81,11 @@ INPUT_NORMS = ("none", "instance")
 
 
 class MaskedStage2(nn.Module):
-    """``PointformerNet`` whose inactive point features are zeroed, and with ``input_norm``
+    """A stage-2 net whose inactive point features are zeroed, and with ``input_norm``
     "instance" normalised per instance: (points, xyz, category) -> the six stage-2 outputs.
     Exported as is, so the graph applies the same mask and normalisation."""
 
-    def __init__(self, net: PointformerNet, active: Sequence[str], input_norm: str = "none"):
+    def __init__(self, net: Stage2Net, active: Sequence[str], input_norm: str = "none"):
         super().__init__()
         if input_norm not in INPUT_NORMS:
             raise InputError("input_norm", f"must be one of {INPUT_NORMS}, got {input_norm!r}")
@@ -158,10 +160,12 @@ def stage2_targets(R: np.ndarray, t: np.ndarray, size: np.ndarray, category_id: 
 STAGE2_INPUTS = ("estimated", "ground_truth")
 
 
-def variant_suffix(features: str, stage2_inputs: str) -> str:
-    """The folder suffix of a stage-2 variant in a run folder: ``_<features>`` for
-    another feature set, ``_gt`` for a stage 2 trained on ground-truth inputs."""
-    return ("" if features == "full" else f"_{features}") + ("_gt" if stage2_inputs == "ground_truth" else "")
+def variant_suffix(features: str, stage2_inputs: str, embedding: str = "pointformer") -> str:
+    """The folder suffix of a stage-2 variant in a run folder: ``_<embedding>`` for another
+    embedding than the Pointformer, ``_<features>`` for another feature set, ``_gt`` for a
+    stage 2 trained on ground-truth inputs (e.g. ``_gcn_depth_only``)."""
+    return (("" if embedding == "pointformer" else f"_{embedding}") + ("" if features == "full" else f"_{features}")
+            + ("_gt" if stage2_inputs == "ground_truth" else ""))
 
 
 def precompute_inputs(
@@ -301,8 +305,11 @@ class Stage2Settings:
         N, points per instance.
     features : str
         Key of ``FEATURE_SETS``.
+    embedding : str
+        Key of ``export.nets.STAGE2_NETS``: "pointformer" (``PointformerNet``) or "gcn"
+        (``GCN3DNet``).
     net : mapping
-        ``PointformerNet`` arguments (empty: its defaults).
+        Arguments of the embedding's net (empty: its defaults).
     seed : int
     checkpoint_every : int
     init : str or None
@@ -319,7 +326,8 @@ class Stage2Settings:
     warmup: float = 0.05
     num_points: int = 512
     features: str = "full"
-    net: Mapping[str, int] | None = None
+    embedding: str = "pointformer"
+    net: Mapping[str, Any] | None = None
     seed: int = 0
     checkpoint_every: int = 100
     init: str | None = None
@@ -331,12 +339,18 @@ class Stage2Settings:
             raise InputError("features", f"must be one of {sorted(FEATURE_SETS)}, got {self.features!r}")
         if self.input_norm not in INPUT_NORMS:
             raise InputError("input_norm", f"must be one of {INPUT_NORMS}, got {self.input_norm!r}")
+        if self.embedding not in STAGE2_NETS:
+            raise InputError("embedding", f"must be one of {sorted(STAGE2_NETS)}, got {self.embedding!r}")
         if not 0 <= self.warmup < 1:
             raise InputError("warmup", f"must be a fraction in [0, 1), got {self.warmup}")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["net"] = dict(self.net or {})
+        # Left out for the Pointformer: the resume fingerprints of the runs begun before there was
+        # a choice stay valid.
+        if self.embedding == "pointformer":
+            del d["embedding"]
         return d
 
 
@@ -346,7 +360,11 @@ def build_model(settings: Stage2Settings) -> MaskedStage2:
     net_args = dict(settings.net or {})
     if settings.input_norm == "instance":
         net_args["point_dim"] = NORMALIZED_DIM
-    model = MaskedStage2(PointformerNet(**net_args), FEATURE_SETS[settings.features], settings.input_norm)
+    try:
+        net = STAGE2_NETS[settings.embedding](**net_args)
+    except TypeError as exc:  # e.g. a run folder's Pointformer widths given to the 3D-GCN
+        raise InputError("stage2_net", f"not arguments of the {settings.embedding!r} net: {exc}") from None
+    model = MaskedStage2(net, FEATURE_SETS[settings.features], settings.input_norm)
     if settings.init is not None:
         start, provenance = load_checkpoint(settings.init, "stage2")
         if start.config != model.net.config:
@@ -374,8 +392,8 @@ def train_stage2(
     stop: StopFlag | None = None,
 ) -> LoopOutcome:
     """Train (or resume) stage 2 in ``out_dir``; writes ``stage2.pt`` (``save_checkpoint`` of the
-    inner ``PointformerNet``, provenance with ``active_features`` and ``mean_sizes``) and
-    ``done.json`` when finished."""
+    inner stage-2 net, provenance with ``embedding``, ``active_features``, ``input_norm`` and
+    ``mean_sizes``) and ``done.json`` when finished."""
     out_dir = Path(out_dir)
     if (out_dir / DONE_FILE).exists():
         done = read_json(out_dir / DONE_FILE)
@@ -395,7 +413,8 @@ def train_stage2(
         path = out_dir / CHECKPOINT_FILE
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
         save_checkpoint(tmp, model.net, "stage2", {
-            **provenance, "active_features": list(model.active), "input_norm": model.input_norm,
+            **provenance, "embedding": model.net.embedding, "active_features": list(model.active),
+            "input_norm": model.input_norm,
             "mean_sizes": dataset.mean_sizes,
             "num_points": settings.num_points, "settings": settings.to_dict(),
         })
@@ -404,7 +423,7 @@ def train_stage2(
     return outcome
 
 
-def masked_for_export(net: PointformerNet, active: Sequence[str], input_norm: str = "none") -> nn.Module:
+def masked_for_export(net: Stage2Net, active: Sequence[str], input_norm: str = "none") -> nn.Module:
     """The module to export: the net itself when every feature is active and the inputs are not
     normalised, else ``MaskedStage2``."""
     if tuple(active) == POINT_FEATURES and input_norm == "none":

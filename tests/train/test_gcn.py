@@ -358,3 +358,143 @@ def test_onnx_graph_is_matmul_topk_gather(exported):
     ops = collections.Counter(node.op_type for node in onnx.load(str(path)).graph.node)
     assert ops["TopK"] == 5 and ops["MatMul"] >= 5 and ops["Gather"] >= 5  # 3 graphs + 2 nearest-point maps
     assert not {"Loop", "Scan", "If", "NonZero", "ScatterND", "ScatterElements", "RandomUniform"} & set(ops)
+
+
+def test_the_runtime_runs_a_gcn_folder_unchanged(tmp_path):
+    from transnet_infer.estimator import Estimator
+
+    folder = tmp_path / "models"
+    export_models(folder, _stage1(), _narrow(seed=9), patch_size=32, num_points=48, mean_sizes=MEAN_SIZES,
+                  provenance={**PROVENANCE, "stage2_embedding": "gcn"})
+    rng = np.random.default_rng(9)
+    rgb = rng.integers(0, 256, size=(60, 80, 3), dtype=np.uint8)
+    depth = (0.8 + 0.01 * rng.standard_normal((60, 80))).astype(np.float32)
+    label = np.zeros((60, 80), np.int32)
+    label[10:30, 10:25], label[35:55, 40:70] = 1, 2
+    K = np.array([[90.0, 0, 40], [0, 90.0, 30], [0, 0, 1]])
+    frame = Estimator(folder, threads=1).estimate(rgb, depth, K, label, {1: "bottle", 2: "bowl"})
+    assert [i.object_id for i in frame.instances] == [1, 2] and not frame.skipped
+    for i in frame.instances:
+        assert np.isfinite(i.t).all() and np.isfinite(i.size).all()
+        np.testing.assert_allclose(i.R.T @ i.R, np.eye(3), atol=1e-5)
+    # The weights of a 3D-GCN folder are not read back into a Pointformer.
+    from export.nets.from_onnx import nets_from_onnx
+
+    with pytest.raises(ModelError, match="'gcn' net"):
+        nets_from_onnx(folder)
+
+
+# ---------------------------------------------------------------- training
+
+
+class _RandomClouds:
+    """Seeded stage-2 batches without a rendered set (``PointCloudDataset``'s interface): random
+    clouds, one-hot categories and rotations; a batch is a pure function of (epoch, items)."""
+
+    mean_sizes = {c.name: (0.1, 0.1, 0.2) for c in CATEGORIES}
+
+    def __init__(self, n_items: int, num_points: int):
+        self.n_items, self.num_points = n_items, num_points
+
+    def __len__(self) -> int:
+        return self.n_items
+
+    def batch(self, epoch, items):
+        g = np.random.default_rng([epoch, *map(int, items)])
+        b = len(items)
+        cat = g.integers(1, len(CATEGORIES) + 1, size=b)
+        R = np.linalg.qr(g.normal(size=(b, 3, 3)))[0]
+        targets = s2.Targets(0.01 * g.normal(size=(b, 3)), R[:, :, 2], R[:, :, 0], 0.01 * g.normal(size=(b, 3)), cat)
+        inputs = (torch.from_numpy(g.uniform(size=(b, self.num_points, 10)).astype(np.float32)),
+                  torch.from_numpy(0.05 * g.normal(size=(b, self.num_points, 3)).astype(np.float32)),
+                  torch.eye(len(CATEGORIES))[cat - 1])
+        return inputs, targets
+
+
+def _gcn_settings(**kw) -> s2.Stage2Settings:
+    return s2.Stage2Settings(**{"epochs": 3, "batch_size": 4, "lr": 1e-3, "num_points": 24, "embedding": "gcn",
+                                "net": NARROW, "checkpoint_every": 2, **kw})
+
+
+def test_gcn_stage2_trains_resumes_exactly_and_records_the_embedding(tmp_path):
+    from export.train.loop import Budget, read_log
+
+    ds, settings = _RandomClouds(8, 24), _gcn_settings()  # 2 steps an epoch, 6 in all
+    args = (ds, settings, Budget(None), {"test": 1}, {"data": "random"})
+    assert s2.train_stage2(tmp_path / "a", *args).finished
+    assert not s2.train_stage2(tmp_path / "b", *args, max_steps=3).finished
+    assert s2.train_stage2(tmp_path / "b", *args).finished
+    a, b = read_log(tmp_path / "a" / "log.jsonl"), read_log(tmp_path / "b" / "log.jsonl")
+    assert [r["step"] for r in b] == list(range(1, 7))
+    assert [r["loss"] for r in a] == [r["loss"] for r in b]
+    net, provenance = load_checkpoint(tmp_path / "a" / s2.CHECKPOINT_FILE, "stage2")
+    assert isinstance(net, GCN3DNet) and net.config["widths"] == NARROW["widths"]
+    assert provenance["embedding"] == "gcn" and provenance["settings"]["embedding"] == "gcn"
+    # The Pointformer's settings leave the key out: fingerprints of runs begun before it still match.
+    assert "embedding" not in s2.Stage2Settings().to_dict()
+    # Fine-tuning takes a 3D-GCN checkpoint, not a Pointformer's, nor one of other widths.
+    init = str(tmp_path / "a" / s2.CHECKPOINT_FILE)
+    tuned = s2.build_model(_gcn_settings(init=init))
+    for k, v in net.state_dict().items():
+        assert torch.equal(tuned.net.state_dict()[k], v)
+    pointformer = s2.Stage2Settings(net={"dim": 16, "blocks": 1, "heads": 2, "global_dim": 16, "decoder_dim": 16},
+                                    init=init)
+    for bad in (pointformer, _gcn_settings(init=init, net={**NARROW, "supports": 2})):
+        with pytest.raises(InputError, match="init"):
+            s2.build_model(bad)
+
+
+def test_gcn_settings_build_the_variants():
+    model = s2.build_model(_gcn_settings(input_norm="instance", features="depth_only"))
+    assert isinstance(model.net, GCN3DNet) and model.net.config["point_dim"] == 17
+    with torch.no_grad():
+        out = model(*_inputs(2, 24, seed=10))
+    assert all(torch.isfinite(o).all() for o in out)
+    with pytest.raises(InputError, match="stage2_net"):  # a Pointformer's widths given to the 3D-GCN
+        s2.build_model(_gcn_settings(net={"dim": 64}))
+    with pytest.raises(InputError, match="embedding"):
+        _gcn_settings(embedding="pointnet")
+    assert s2.variant_suffix("depth_only", "estimated", "gcn") == "_gcn_depth_only"
+    assert s2.variant_suffix("no_normals", "ground_truth", "gcn") == "_gcn_no_normals_gt"
+    assert s2.variant_suffix("full", "estimated") == "" and s2.variant_suffix("full", "ground_truth") == "_gt"
+
+
+# As tests/train/test_train.py's tiny set (96 x 72, 2 spp): every category among its training instances.
+SYNTH_ARGS = ["--split", "both", "--scenes", "6", "--test-scenes", "1", "--frames", "2", "--seed", "3",
+              "--width", "96", "--height", "72", "--spp", "2", "--workers", "1", "--train-instances", "1",
+              "--test-instances", "1", "--no-progress"]
+
+
+def test_recipe_embedding_gcn_trains_resumes_exports_and_evaluates_in_its_own_folders(tmp_path):
+    pytest.importorskip("mitsuba", reason="needs the 'synth' extra: pip install '.[synth]'")
+    from export.synth.__main__ import main as synth_main
+    from export.train.__main__ import EXIT_STOPPED
+    from export.train.__main__ import main as train_main
+    from export.train.loop import read_log
+
+    torch.set_num_threads(1)
+    root, run = tmp_path / "synth", tmp_path / "run"
+    assert synth_main(["--out", str(root), *SYNTH_ARGS]) == 0
+    common = ["--run-dir", str(run), "--data-root", str(root), "--threads", "1", "--patch-size", "32",
+              "--min-mask-px", "8", "--depth-width", "4", "--normals-width", "4", "--num-points", "32",
+              "--depth-epochs", "1", "--normals-epochs", "1", "--stage2-epochs", "2", "--depth-batch", "4",
+              "--normals-batch", "4", "--stage2-batch", "4", "--stage2-views", "1"]
+    assert train_main(["data", *common]) == 0
+    assert train_main(["stage1", "--run-dir", str(run)]) == 0
+    gcn = ["--embedding", "gcn", "--stage2-net", json.dumps(NARROW)]
+    assert train_main(["stage2", "--run-dir", str(run), *gcn, "--max-steps", "2"]) == EXIT_STOPPED
+    assert (run / "stage2_gcn" / "state.pt").exists() and not (run / "stage2").exists()
+    assert train_main(["all", "--run-dir", str(run)]) == 0  # the stored settings: resumes, exports, evaluates
+    log = read_log(run / "stage2_gcn" / "log.jsonl")
+    assert [r["step"] for r in log] == list(range(1, len(log) + 1)) and len(log) > 2
+    manifest = json.loads((run / "models_gcn" / "manifest.json").read_text())
+    assert manifest["provenance"]["stage2_embedding"] == "gcn"
+    assert manifest["provenance"]["training"]["stage2"]["embedding"] == "gcn"
+    assert set(json.loads((run / "eval_gcn" / "metrics.json").read_text())["mean"]) >= {"3D25", "5deg5cm"}
+    assert not (run / "models").exists() and not (run / "report").exists()
+    # The GPV-Pose-style baseline: the 3D-GCN on the back-projected completed depth.
+    assert train_main(["all", "--run-dir", str(run), "--features", "depth_only"]) == 0
+    baseline = json.loads((run / "models_gcn_depth_only" / "manifest.json").read_text())["provenance"]
+    assert baseline["stage2_embedding"] == "gcn"
+    assert baseline["active_point_features"] == list(s2.FEATURE_SETS["depth_only"])
+    assert (run / "eval_gcn_depth_only" / "metrics.json").exists()
