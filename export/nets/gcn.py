@@ -35,7 +35,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from export.nets.normals import check_positive_ints, safe_normalize
+from export.nets.normals import check_positive_ints
 from export.nets.stage2 import NUM_POINT_FEATURES, Stage2Net
 from transnet_infer.categories import CATEGORIES
 from transnet_infer.errors import InputError
@@ -57,8 +57,8 @@ def knn(query: torch.Tensor, points: torch.Tensor, k: int, exclude_self: bool = 
     k : int
         Neighbours per query point.
     exclude_self : bool
-        ``query`` is ``points`` and a point is not its own neighbour (a copy of it at the same
-        place still is).
+        ``query`` is ``points`` and a point ranks after all the others: it is its own neighbour
+        only when k = N (a copy of it at the same place is an ordinary neighbour).
 
     Returns
     -------
@@ -68,12 +68,11 @@ def knn(query: torch.Tensor, points: torch.Tensor, k: int, exclude_self: bool = 
     Raises
     ------
     InputError
-        If there are fewer than k candidates (N, or N - 1 with ``exclude_self``); checked in
-        eager mode, in the graph TopK fails instead.
+        If k > N; checked in eager mode, in the graph TopK fails instead.
     """
     n = points.shape[1]
-    if not torch.compiler.is_exporting() and k > n - int(exclude_self):
-        raise InputError("k", f"{k} neighbours asked among {n - int(exclude_self)} candidate points")
+    if not torch.compiler.is_exporting() and k > n:
+        raise InputError("k", f"{k} neighbours asked among {n} points")
     with torch.autocast(query.device.type, enabled=False):
         dist = ((query * query).sum(-1, keepdim=True) - 2.0 * query @ points.transpose(1, 2)
                 + (points * points).sum(-1).unsqueeze(1))
@@ -95,9 +94,24 @@ def gather_points(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return rows.view(b, idx.shape[1], idx.shape[2], c)
 
 
+# |v|^2 below this is a zero vector (a neighbour at the point's own place: a copy of it, or itself).
+_MIN_SQUARED_NORM = 1e-12
+
+
+def unit_vectors(v: torch.Tensor, dim: int) -> torch.Tensor:
+    """``v / |v|`` along ``dim``, the zero vector kept 0.
+
+    Not ``safe_normalize``'s ``v / sqrt(|v|^2 + eps^2)``: the ONNX exporter's optimiser takes an
+    addition of 1e-12 for an ``x + 0`` (its tolerance is 1e-8) and drops it, which turns the zero
+    direction toward a copy of a point (the sampler repeats pixels of small instances) into NaN
+    in the graph. A floor under the squared norm survives the export.
+    """
+    return v * torch.rsqrt(torch.clamp((v * v).sum(dim=dim, keepdim=True), min=_MIN_SQUARED_NORM))
+
+
 def neighbour_directions(xyz: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """(B, N, K, 3) unit vectors from each point to its neighbours (0 toward a copy of itself)."""
-    return safe_normalize(gather_points(xyz, idx) - xyz.unsqueeze(2), dim=-1)
+    return unit_vectors(gather_points(xyz, idx) - xyz.unsqueeze(2), dim=-1)
 
 
 class GraphConv(nn.Module):
@@ -121,7 +135,7 @@ class GraphConv(nn.Module):
         self.directions = nn.Parameter(torch.randn(3, supports * out_dim))
 
     def forward(self, x: torch.Tensor, directions: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-        theta = torch.relu(directions @ safe_normalize(self.directions, dim=0))  # (B, N, K, S * out)
+        theta = torch.relu(directions @ unit_vectors(self.directions, dim=0))  # (B, N, K, S * out)
         # max over the neighbours (max, not amax: its gradient is one scatter, not a mask of ties)
         response = (theta * gather_points(self.support(x), idx)).max(dim=2).values
         return self.centre(x) + response.unflatten(-1, (-1, self.out_dim)).sum(dim=-2)  # sum over the supports
@@ -160,7 +174,8 @@ class GCN3DNet(Stage2Net):
         global feature the last width.
     neighbours : int
         k of the convolutions' k-NN graph, rebuilt at every level; a level of k points or fewer
-        (a small N) joins every point to all the others.
+        (a small N) joins every point to all the others, and a lone point to itself (it has no
+        direction, so its supports see nothing).
     supports : int
         Support directions per kernel (S).
     pool_neighbours : int
@@ -216,19 +231,14 @@ class GCN3DNet(Stage2Net):
             self.levels.append(blocks)
         self._add_decoders(sum(map(sum, levels)), levels[-1][-1], decoder_dim, num_categories)
 
-    @property
-    def min_points(self) -> int:
-        """The smallest N for which the coarsest level still has two points (a neighbour each)."""
-        return self.pool_stride ** (len(self.levels) - 1) + 1
-
     def embed(self, points: torch.Tensor, xyz: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        if not torch.compiler.is_exporting() and points.shape[1] < self.min_points:
-            raise InputError("num_points", f"{points.shape[1]} points; this 3D-GCN needs at least {self.min_points}")
         x, pos, feats = points, xyz, []
         nearest = None  # of every point of the full cloud, its nearest point of the current level
         for i, level in enumerate(self.levels):
-            # sym_min, not min: in the graph the point count is symbolic and k becomes Min(k, N - 1).
-            idx = knn(pos, pos, torch.sym_min(self.neighbours, pos.shape[1] - 1), exclude_self=True)
+            # k = min(neighbours, N - 1), at least 1: never an empty neighbourhood (a max over none
+            # is -inf). sym_min / sym_max: in the graph N is symbolic and k becomes Min / Max of it.
+            k = torch.sym_min(self.neighbours, torch.sym_max(pos.shape[1] - 1, 1))
+            idx = knn(pos, pos, k, exclude_self=True)
             directions = neighbour_directions(pos, idx)
             for block in level:
                 x = block(x, directions, idx)

@@ -33,10 +33,9 @@ from transnet_infer.categories import CATEGORIES  # noqa: E402
 from transnet_infer.errors import InputError, ModelError  # noqa: E402
 
 # Narrow enough for brute-force loops: 3 levels, k = 4, strides of 2. The coarsest level has
-# ceil(N / 4) points: 5 <= N <= 16 leaves it fewer than k + 1, N < 5 a single point.
+# ceil(N / 4) points: 5 <= N <= 16 leaves it fewer than k + 1, N <= 4 a single point.
 NARROW = {"widths": [[8, 8], [16, 16], [24]], "neighbours": 4, "supports": 3, "pool_neighbours": 2,
           "pool_stride": 2, "decoder_dim": 16}
-NARROW_MIN_POINTS = 5
 RTOL, ATOL = 1e-4, 1e-5  # as tests/train/test_export.py
 MEAN_SIZES = {c.name: [0.05 + 0.01 * c.id, 0.06, 0.1 + 0.02 * c.id] for c in CATEGORIES}
 PROVENANCE = {"trained": False, "data_seed": None, "data": "none (test)", "command": "pytest"}
@@ -57,7 +56,8 @@ def _inputs(b: int, n: int, seed: int) -> tuple[torch.Tensor, ...]:
 
 
 def _knn_reference(query: np.ndarray, points: np.ndarray, exclude_self: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Per query: all candidate indices by ascending float64 distance (stable), and the distances."""
+    """Per query: all indices by ascending float64 distance (stable; with ``exclude_self`` the point
+    itself last), and the distances."""
     d = ((query[:, :, None, :] - points[:, None, :, :]) ** 2).sum(-1)
     if exclude_self:
         d[:, np.arange(d.shape[1]), np.arange(d.shape[1])] = np.inf
@@ -66,8 +66,8 @@ def _knn_reference(query: np.ndarray, points: np.ndarray, exclude_self: bool) ->
 
 
 def _unit(v: np.ndarray, axis: int) -> np.ndarray:
-    """safe_normalize: v / sqrt(|v|^2 + 1e-12)."""
-    return v / np.sqrt((v * v).sum(axis=axis, keepdims=True) + 1e-12)
+    """v / |v|, the zero vector 0 (|v|^2 floored at 1e-12)."""
+    return v / np.sqrt(np.maximum((v * v).sum(axis=axis, keepdims=True), 1e-12))
 
 
 def _conv_reference(conv: GraphConv, x: np.ndarray, xyz: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -104,7 +104,7 @@ def _embed_reference(net: GCN3DNet, points: np.ndarray, xyz: np.ndarray) -> tupl
     cfg = net.config
     x, pos, nearest, feats = points, xyz, None, []
     for i, level in enumerate(net.levels):
-        idx = _knn_reference(pos, pos, exclude_self=True)[0][..., : min(cfg["neighbours"], pos.shape[1] - 1)]
+        idx = _knn_reference(pos, pos, exclude_self=True)[0][..., : min(cfg["neighbours"], max(pos.shape[1] - 1, 1))]
         for block in level:
             x = np.maximum(_layer_norm(_conv_reference(block.conv, x, pos, idx), block.norm), 0.0)
             feats.append(x if nearest is None else np.take_along_axis(x, nearest[..., None], axis=1))
@@ -119,7 +119,7 @@ def _embed_reference(net: GCN3DNet, points: np.ndarray, xyz: np.ndarray) -> tupl
 
 
 @pytest.mark.parametrize(("b", "n", "k", "exclude_self"), [(1, 5, 4, True), (3, 40, 7, True), (2, 200, 10, True),
-                                                           (2, 30, 30, False)])
+                                                           (2, 6, 6, True), (2, 30, 30, False)])
 def test_knn_matches_the_float64_brute_force(b, n, k, exclude_self):
     xyz = np.random.default_rng(n).normal(scale=0.05, size=(b, n, 3))
     got = knn(torch.from_numpy(xyz).float(), torch.from_numpy(xyz).float(), k, exclude_self).numpy()
@@ -156,12 +156,12 @@ def test_knn_ties_take_any_of_the_equally_near_points_and_copies_count():
 
 def test_knn_refuses_more_neighbours_than_points():
     xyz = torch.randn(2, 8, 3)
-    assert knn(xyz, xyz, 7, exclude_self=True).shape == (2, 8, 7)
+    every = knn(xyz, xyz, 8, exclude_self=True)
+    np.testing.assert_array_equal(every[:, :, -1].numpy(), np.tile(np.arange(8), (2, 1)))  # itself last
     assert knn(xyz, xyz, 8).shape == (2, 8, 8)
-    with pytest.raises(InputError, match="8 neighbours asked among 7"):
-        knn(xyz, xyz, 8, exclude_self=True)
-    with pytest.raises(InputError, match="9 neighbours asked among 8"):
-        knn(xyz, xyz, 9)
+    for exclude_self in (False, True):
+        with pytest.raises(InputError, match="9 neighbours asked among 8 points"):
+            knn(xyz, xyz, 9, exclude_self)
 
 
 # ---------------------------------------------------------------- the layers
@@ -220,8 +220,9 @@ def test_graph_max_pool_matches_a_loop(n, stride):
 # ---------------------------------------------------------------- the net
 
 
-@pytest.mark.parametrize(("b", "n"), [(1, NARROW_MIN_POINTS), (2, 9), (2, 40), (5, 97)])
+@pytest.mark.parametrize(("b", "n"), [(1, 1), (2, 3), (1, 5), (2, 9), (2, 40), (5, 97)])
 def test_embedding_matches_the_composed_reference(b, n):
+    """Down to a lone point at the coarsest level (N <= 4), its own neighbour."""
     net = _narrow(seed=b).double()
     points, xyz, _ = (t.double() for t in _inputs(b, n, seed=n))
     with torch.no_grad():
@@ -232,23 +233,16 @@ def test_embedding_matches_the_composed_reference(b, n):
     np.testing.assert_allclose(glob.numpy(), want_glob, rtol=1e-9, atol=1e-10)
 
 
-@pytest.mark.parametrize(("b", "n"), [(1, 17), (3, 512), (2, 700)])
+@pytest.mark.parametrize(("b", "n"), [(1, 1), (2, 16), (3, 512), (2, 700)])
 def test_default_net_outputs(b, n):
     torch.manual_seed(0)
     net = GCN3DNet().eval()
-    assert net.min_points == 17  # two points at the coarsest level, a sixteenth of the points
     with torch.no_grad():
         out = net(*_inputs(b, n, seed=n))
     assert [tuple(o.shape) for o in out] == [(b, 3), (b, 3), (b, 1), (b, 3), (b, 1), (b, 3)]
     np.testing.assert_allclose(out[1].norm(dim=1).numpy(), 1.0, atol=1e-5)
     np.testing.assert_allclose(out[3].norm(dim=1).numpy(), 1.0, atol=1e-5)
     assert ((out[2] > 0) & (out[2] < 1)).all() and ((out[4] > 0) & (out[4] < 1)).all()
-
-
-def test_too_few_points_are_refused_with_the_minimum():
-    net = _narrow()
-    with pytest.raises(InputError, match=f"4 points; this 3D-GCN needs at least {NARROW_MIN_POINTS}"):
-        net(*_inputs(2, NARROW_MIN_POINTS - 1, seed=0))
 
 
 def test_invariant_to_orders_that_keep_the_pooled_positions():
@@ -342,15 +336,29 @@ def _run_both(path, net, inputs):
         return got, net(*inputs)
 
 
-@pytest.mark.parametrize(("name", "b", "n"), [("narrow", 1, NARROW_MIN_POINTS), ("narrow", 2, 11), ("narrow", 5, 48),
+@pytest.mark.parametrize(("name", "b", "n"), [("narrow", 1, 1), ("narrow", 2, 3), ("narrow", 2, 11), ("narrow", 5, 48),
                                               ("narrow", 3, 13 * 17), ("narrow", 2, 500), ("baseline", 1, 512),
-                                              ("baseline", 4, 300)])
+                                              ("baseline", 4, 300), ("baseline", 2, 16)])
 def test_onnx_parity_with_dynamic_batch_and_points(exported, name, b, n):
     path, net = exported[name]
     got, want = _run_both(path, net, _inputs(b, n, seed=b + n))
     for out_name, g, w in zip(STAGE2_OUTPUTS, got, want, strict=True):
         assert g.shape == tuple(w.shape), out_name
         np.testing.assert_allclose(g, w.numpy(), rtol=RTOL, atol=ATOL, err_msg=out_name)
+
+
+def test_onnx_parity_with_repeated_points(exported):
+    """An instance with fewer sampleable pixels than N repeats some (points.sample_indices): a point
+    and its copy are neighbours at distance 0, with no direction between them."""
+    for name, n in (("narrow", 40), ("baseline", 512)):
+        path, net = exported[name]
+        points, xyz, cat = _inputs(2, n, seed=n)
+        copies = torch.randint(0, n // 3, (n - n // 3,), generator=torch.Generator().manual_seed(n))
+        points[:, n // 3 :], xyz[:, n // 3 :] = points[:, copies], xyz[:, copies]
+        got, want = _run_both(path, net, (points, xyz, cat))
+        for out_name, g, w in zip(STAGE2_OUTPUTS, got, want, strict=True):
+            assert np.isfinite(g).all(), out_name
+            np.testing.assert_allclose(g, w.numpy(), rtol=RTOL, atol=ATOL, err_msg=out_name)
 
 
 def test_onnx_graph_is_matmul_topk_gather(exported):
