@@ -85,8 +85,8 @@ def knn(query: torch.Tensor, points: torch.Tensor, k: int, exclude_self: bool = 
 def gather_points(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """(B, N, C) features at (B, M, K) indices -> (B, M, K, C), as one Gather over B x N rows.
 
-    ``index_select``, not indexing: its gradient is an ``index_add`` (several times faster on the
-    CPU than the ``index_put`` that indexing's gradient is).
+    ``index_select``, not indexing: its gradient is an ``index_add``, faster on the CPU than the
+    accumulating ``index_put`` of indexing's gradient.
     """
     b, n, c = x.shape
     offset = (torch.arange(b, device=idx.device) * n).view(b, 1, 1)
