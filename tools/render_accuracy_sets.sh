@@ -9,6 +9,9 @@ cd "$(dirname "$0")/.."
 OUT=${1:-/work/data/synth2}
 LOGS=$(dirname "$OUT")/logs
 mkdir -p "$OUT" "$LOGS"
+# nice alone does not yield to processes of other sessions where the kernel groups tasks per
+# session (autogroup): lower this session's group too, where the kernel has one.
+if [ -w /proc/self/autogroup ]; then echo 19 > /proc/self/autogroup; fi
 run() {  # NAME ARGS...: one resumable generator call, logged
     local name=$1; shift
     echo "$(date -Is) start $name" >> "$LOGS/$name.log"
