@@ -7,7 +7,7 @@ metrics. It writes to ``<run>/report/``:
     frames.jsonl     per frame: every configuration's predictions and the frame's pixel sums
                      (the step resumes from it)
     report.json      the pose reports (per category and mean) and the pixel metrics
-    tables.md        Tables 1, 3, 4-5, 6, the per-category rows, the per-axis errors and how
+    tables.md        Tables 1, 2, 3, 4-5, 6, the per-category rows, the per-axis errors and how
                      well the confidences rank them (TransNet EST/EST and GT/GT), and, where the
                      models have a stage1_int8 graph, its accuracy beside fp32 (docs/PERFORMANCE.md)
     plots/*.png      accuracy against the rotation, translation and IoU thresholds (TransNet EST/EST)
@@ -59,6 +59,7 @@ class Config:
     normals: str  # "EST" or "GT"
     precision: str = "fp32"  # of stage 1 ("int8": the models' stage1_int8 graph)
     trained_on: str = "estimated"  # what stage 2 was trained on (the recipe's --stage2-inputs)
+    embedding: str = "pointformer"  # stage 2's point embedding (the recipe's --embedding)
 
     @property
     def name(self) -> str:
@@ -66,21 +67,30 @@ class Config:
 
     @property
     def models(self) -> str:
-        """Key of the estimator: the feature variant, what its stage 2 trained on, its stage-1 precision."""
-        return (self.features + ("-gt" if self.trained_on == "ground_truth" else "")
-                + ("-int8" if self.precision == "int8" else ""))
+        """Key of the estimator: the embedding (but the Pointformer), the feature variant, what its
+        stage 2 trained on, its stage-1 precision."""
+        return (("" if self.embedding == "pointformer" else f"{self.embedding}-") + self.features
+                + ("-gt" if self.trained_on == "ground_truth" else "") + ("-int8" if self.precision == "int8" else ""))
 
     @property
     def folder(self) -> str:
         """The run's models folder of this configuration."""
-        return "models" + variant_suffix(self.features, self.trained_on)
+        return "models" + variant_suffix(self.features, self.trained_on, self.embedding)
 
 
 TRANSNET = Config("full", "EST", "EST")
 TRANSNET_INT8 = Config("full", "EST", "EST", "int8")
 TRAINED_ON_GT = Config("full", "GT", "GT", trained_on="ground_truth")
+# The paper's Table 1 baseline, GPV-Pose: a 3D-GCN on the back-projected completed depth.
+GPV_POSE_STYLE = Config("depth_only", "EST", "EST", embedding="gcn")
+# Table 2: the embeddings on depth, RGB and rays (no normals), each trained and tested on
+# ground-truth depth (the normals, masked out, are stage 1's) and on stage 1's depth.
+TABLE2 = {(embedding, depth): Config("no_normals", depth, "EST", trained_on="ground_truth" if depth == "GT" else
+                                     "estimated", embedding=embedding)
+          for embedding in ("pointformer", "gcn") for depth in ("GT", "EST")}
 CONFIGS = (TRANSNET, Config("full", "GT", "GT"), Config("full", "GT", "EST"), Config("full", "EST", "GT"),
-           Config("no_normals", "EST", "EST"), Config("depth_only", "EST", "EST"), TRANSNET_INT8, TRAINED_ON_GT)
+           Config("no_normals", "EST", "EST"), Config("depth_only", "EST", "EST"), TRANSNET_INT8, TRAINED_ON_GT,
+           GPV_POSE_STYLE, TABLE2["pointformer", "GT"], TABLE2["gcn", "GT"], TABLE2["gcn", "EST"])
 # Pixel metrics: (name, estimator key, what is scored)
 PIXEL_SETS = (("depth_raw", "full", "raw"), ("depth_completed", "full", "depth"), ("normals", "full", "normals"),
               ("depth_completed_int8", "full-int8", "depth"), ("normals_int8", "full-int8", "normals"))
@@ -162,11 +172,21 @@ def tables(reports: Mapping[str, Any], axes: Mapping[str, Any], pixels: Mapping[
 
     parts = []
     baseline, no_normals = Config("depth_only", "EST", "EST").name, Config("no_normals", "EST", "EST").name
-    if have(TRANSNET.name, baseline):
-        parts += ["Table 1: TransNet against the depth-only baseline (EST/EST)", "",
+    baselines = [("GPV-Pose-style baseline (3D-GCN, depth only)", GPV_POSE_STYLE.name),
+                 ("depth-only baseline (Pointformer)", baseline)]
+    baselines = [(label, name) for label, name in baselines if name in reports]
+    if have(TRANSNET.name) and baselines:
+        parts += ["Table 1: TransNet against the baselines on completed depth alone (EST/EST)", "",
                   markdown_table(["method", *TABLE1_KEYS],
-                                 [_row("TransNet", reports[TRANSNET.name], TABLE1_KEYS),
-                                  _row("depth-only baseline", reports[baseline], TABLE1_KEYS)]), ""]
+                                 [_row("TransNet", reports[TRANSNET.name], TABLE1_KEYS)]
+                                 + [_row(label, reports[name], TABLE1_KEYS) for label, name in baselines]), ""]
+    table2 = [(f"{'3D-GCN' if e == 'gcn' else 'Pointformer'}, {'ground-truth' if d == 'GT' else 'estimated'} depth",
+               c.name) for (e, d), c in TABLE2.items() if c.name in reports]
+    if table2:
+        parts += ["Table 2: the point embedding, on depth, RGB and rays (no normals); stage 2 trained and tested "
+                  "on ground-truth or on estimated depth", "",
+                  markdown_table(["embedding, depth", *TABLE1_KEYS],
+                                 [_row(label, reports[name], TABLE1_KEYS) for label, name in table2]), ""]
     if have(TRANSNET.name, no_normals):
         parts += ["Table 3: the generalized point cloud with and without normals (EST/EST)", "",
                   markdown_table(["point features", *TABLE1_KEYS],

@@ -467,6 +467,7 @@ def test_gcn_settings_build_the_variants():
     assert s2.variant_suffix("full", "estimated") == "" and s2.variant_suffix("full", "ground_truth") == "_gt"
 
 
+TINY_POINTFORMER = {"dim": 16, "blocks": 1, "heads": 2, "ffn_mult": 2, "global_dim": 16, "decoder_dim": 16}
 # As tests/train/test_train.py's tiny set (96 x 72, 2 spp): every category among its training instances.
 SYNTH_ARGS = ["--split", "both", "--scenes", "6", "--test-scenes", "1", "--frames", "2", "--seed", "3",
               "--width", "96", "--height", "72", "--spp", "2", "--workers", "1", "--train-instances", "1",
@@ -506,3 +507,26 @@ def test_recipe_embedding_gcn_trains_resumes_exports_and_evaluates_in_its_own_fo
     assert baseline["stage2_embedding"] == "gcn"
     assert baseline["active_point_features"] == list(s2.FEATURE_SETS["depth_only"])
     assert (run / "eval_gcn_depth_only" / "metrics.json").exists()
+    # The Pointformer's full run reports them beside TransNet: Table 1's baseline, Table 2's rows present.
+    assert train_main(["all", "--run-dir", str(run), "--features", "no_normals"]) == 0
+    assert train_main(["all", "--run-dir", str(run), "--features", "full", "--embedding", "pointformer",
+                       "--stage2-net", json.dumps(TINY_POINTFORMER)]) == 0
+    report = json.loads((run / "report" / "report.json").read_text())
+    assert {"gcn-depth_only:EST/EST", "gcn-no_normals:EST/EST"} <= set(report["poses"])
+    assert report["models"]["gcn-no_normals"] == "models_gcn_no_normals"
+    tables = (run / "report" / "tables.md").read_text()
+    table1, table2 = (tables.split(f"Table {i}:")[1].split(f"Table {i + 1}:")[0] for i in (1, 2))
+    assert "GPV-Pose-style baseline (3D-GCN, depth only)" in table1 and "Pointformer" not in table1
+    assert "3D-GCN, estimated depth" in table2 and "Pointformer," not in table2 and "ground-truth depth" not in table2
+
+
+def test_report_configurations_of_the_gcn_folders():
+    from export.train.report import CONFIGS, GPV_POSE_STYLE, TABLE2
+
+    assert GPV_POSE_STYLE.folder == "models_gcn_depth_only" and GPV_POSE_STYLE.name == "gcn-depth_only:EST/EST"
+    assert TABLE2["gcn", "GT"].folder == "models_gcn_no_normals_gt" and TABLE2["gcn", "GT"].name == \
+        "gcn-no_normals-gt:GT/EST"
+    assert TABLE2["pointformer", "GT"].folder == "models_no_normals_gt"
+    assert TABLE2["pointformer", "EST"].folder == "models_no_normals"
+    assert all(c in CONFIGS for c in (GPV_POSE_STYLE, *TABLE2.values()))
+    assert len({c.name for c in CONFIGS}) == len(CONFIGS)
