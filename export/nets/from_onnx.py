@@ -89,14 +89,32 @@ def _state(net: nn.Module, path: Path) -> dict[str, torch.Tensor]:
     return {k: torch.from_numpy(np.array(v, copy=True)) for k, v in state.items()}
 
 
-def nets_from_onnx(folder: str | Path) -> tuple[Stage1Net, PointformerNet]:
-    """(stage 1, stage 2) torch nets in eval mode with the weights of the folder's fp32 graphs.
+def stage1_from_onnx(folder: str | Path) -> Stage1Net:
+    """The stage-1 torch net (default widths, eval mode) with the weights of the folder's graph:
+    any model folder, whatever its stage 2."""
+    from transnet_infer.models import load_manifest
 
-    The nets have the default widths (those of every shipped model); a graph of other widths
-    fails in ``load_state_dict`` with the names and shapes that disagree, and a stage 2 of another
+    folder = Path(folder)
+    m = load_manifest(folder)
+    stage1 = Stage1Net(DepthNet(), NormalNet())
+    stage1.load_state_dict(_state(stage1, folder / m.stage1.file), strict=True)
+    return stage1.eval()
+
+
+def nets_from_onnx(folder: str | Path) -> tuple[Stage1Net, nn.Module]:
+    """(stage 1, stage 2) torch modules in eval mode with the weights of the folder's fp32 graphs.
+
+    Stage 2 is the module that was exported: the ``PointformerNet`` itself, or, for a feature
+    variant or per-instance input normalisation (manifest ``provenance.active_point_features``
+    and ``provenance.training.stage2.input_norm``), the ``MaskedStage2`` around it. The nets have
+    the default widths (those of every shipped model); a graph of other widths fails in
+    ``load_state_dict`` with the names and shapes that disagree, and a stage 2 of another
     embedding than the Pointformer (manifest ``provenance.stage2_embedding``) is refused.
     """
+    from export.nets.point_inputs import NORMALIZED_DIM
+    from export.train.stage2 import masked_for_export
     from transnet_infer.models import load_manifest
+    from transnet_infer.pipeline.points import POINT_FEATURES
 
     folder = Path(folder)
     m = load_manifest(folder)
@@ -104,8 +122,10 @@ def nets_from_onnx(folder: str | Path) -> tuple[Stage1Net, PointformerNet]:
     if embedding != "pointformer":
         raise ModelError(folder / "manifest.json", f"stage 2 is a {embedding!r} net: only a Pointformer stage 2 "
                                                    "is rebuilt from its graph")
-    stage1, stage2 = Stage1Net(DepthNet(), NormalNet()), PointformerNet(num_categories=len(m.categories))
-    for net, spec in ((stage1, m.stage1), (stage2, m.stage2)):
-        net.load_state_dict(_state(net, folder / spec.file), strict=True)
-        net.eval()
-    return stage1, stage2
+    active = tuple(m.provenance.get("active_point_features", POINT_FEATURES))
+    input_norm = m.provenance.get("training", {}).get("stage2", {}).get("input_norm", "none")
+    net = PointformerNet(num_categories=len(m.categories),
+                         **({"point_dim": NORMALIZED_DIM} if input_norm == "instance" else {}))
+    stage2 = masked_for_export(net, active, input_norm)
+    stage2.load_state_dict(_state(stage2, folder / m.stage2.file), strict=True)
+    return stage1_from_onnx(folder), stage2.eval()

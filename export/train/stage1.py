@@ -69,8 +69,9 @@ class Stage1Settings:
     precision : {"fp32", "bf16"}
         Arithmetic of the forward passes (``export.train.loop.LoopSpec``).
     init : str or None
-        Trained weights to fine-tune from: a model folder (its ONNX graphs, read back by
-        ``export.nets.nets_from_onnx``) or a ``stage1.pt``; None starts from fresh weights.
+        Trained weights to fine-tune from: a model folder (its stage-1 graph, read back by
+        ``export.nets.from_onnx.stage1_from_onnx``, whatever the folder's stage 2) or a
+        ``stage1.pt``; None starts from fresh weights.
         The net then keeps the init's architecture (``width`` must be None or match), and its
         BatchNorms keep their statistics (see :class:`FrozenStatistics`).
     """
@@ -132,9 +133,9 @@ def _init_net(settings: Stage1Settings) -> nn.Module:
     path = Path(settings.init).expanduser()
     try:
         if path.is_dir():
-            from export.nets.from_onnx import nets_from_onnx
+            from export.nets.from_onnx import stage1_from_onnx
 
-            stage1 = nets_from_onnx(path)[0]
+            stage1 = stage1_from_onnx(path)
         else:
             stage1 = load_checkpoint(path, "stage1")[0]
     except (OSError, ValueError, KeyError, RuntimeError) as exc:

@@ -7,8 +7,12 @@ import pytest
 
 torch = pytest.importorskip("torch", reason="the torch nets need the [export] extra")
 
-from export.nets import STAGE1_OUTPUTS, STAGE2_OUTPUTS, PointformerNet  # noqa: E402
-from export.nets.from_onnx import _state, nets_from_onnx  # noqa: E402
+from export.nets import STAGE1_OUTPUTS, STAGE2_OUTPUTS, DepthNet, NormalNet, PointformerNet, Stage1Net  # noqa: E402  # noqa: E402
+from export.nets.from_onnx import _state, nets_from_onnx, stage1_from_onnx  # noqa: E402
+from export.nets.point_inputs import NORMALIZED_DIM  # noqa: E402
+from export.to_onnx import export_models  # noqa: E402
+from export.train.stage2 import FEATURE_SETS, MaskedStage2  # noqa: E402
+from transnet_infer.categories import CATEGORIES  # noqa: E402
 from transnet_infer.models import ModelSet, default_model_dir  # noqa: E402
 
 
@@ -50,3 +54,34 @@ def test_a_graph_of_other_widths_is_refused():
     state = _state(narrow, default_model_dir() / "stage2.onnx")
     with pytest.raises(RuntimeError, match="size mismatch"):
         narrow.load_state_dict(state, strict=True)
+
+
+def test_a_masked_normalised_stage2_is_rebuilt_as_exported(tmp_path):
+    torch.manual_seed(2)
+    masked = MaskedStage2(PointformerNet(point_dim=NORMALIZED_DIM), FEATURE_SETS["no_normals"], "instance").eval()
+    stage1 = Stage1Net(DepthNet(), NormalNet()).eval()
+    # As after training: no two norms alike and no zero shift (the exporter shares equal
+    # constants and drops an Add of zeros).
+    with torch.no_grad():
+        for param in [*masked.parameters(), *stage1.parameters()]:
+            param.add_(0.01 * torch.randn_like(param))
+    folder = tmp_path / "models"
+    export_models(folder, stage1, masked, patch_size=32, num_points=64,
+                  mean_sizes={c.name: [0.1, 0.1, 0.1] for c in CATEGORIES},
+                  provenance={"trained": False, "data_seed": None, "data": "random", "command": "test",
+                              "active_point_features": list(FEATURE_SETS["no_normals"]),
+                              "training": {"stage2": {"input_norm": "instance"}}},
+                  run_dir=tmp_path)
+    rebuilt1, stage2 = nets_from_onnx(folder)
+    assert isinstance(stage2, MaskedStage2) and stage2.input_norm == "instance"
+    rng = np.random.default_rng(4)
+    feeds = {"points": rng.random((3, 40, 10), dtype=np.float32),
+             "xyz": (0.05 * rng.standard_normal((3, 40, 3))).astype(np.float32),
+             "category": np.eye(6, dtype=np.float32)[[0, 2, 5]]}
+    ref = ModelSet(folder, threads=1).run("stage2", feeds, 40)
+    with torch.no_grad():
+        got = stage2(*(torch.from_numpy(feeds[k]) for k in ("points", "xyz", "category")))
+    for name, out in zip(STAGE2_OUTPUTS, got, strict=True):
+        np.testing.assert_allclose(out.numpy(), ref[name], rtol=1e-4, atol=1e-5, err_msg=name)
+    for a, b in zip(rebuilt1.state_dict().values(), stage1_from_onnx(folder).state_dict().values(), strict=True):
+        assert torch.equal(a, b)
