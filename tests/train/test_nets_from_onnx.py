@@ -50,8 +50,8 @@ def test_stage2_matches_onnxruntime(shipped, batch, n):
 
 
 def test_a_graph_of_other_widths_is_refused():
-    narrow = PointformerNet(dim=64)
-    state = _state(narrow, default_model_dir() / "stage2.onnx")
+    narrow = Stage1Net(DepthNet(width=8), NormalNet())
+    state = _state(narrow, default_model_dir() / "stage1.onnx")
     with pytest.raises(RuntimeError, match="size mismatch"):
         narrow.load_state_dict(state, strict=True)
 
