@@ -370,7 +370,7 @@ def step_export(run: Run, budget: Budget, stop: StopFlag) -> bool:
                     "stage2_inputs": c.stage2_inputs, "stage2_embedding": train2.get("embedding", "pointformer"),
                     "training": {"stage1": train1, "stage2": train2}},
         crop_scale=c.crop_scale, min_crop_px=c.min_crop_px, rgb_mean=norm.rgb_mean, rgb_std=norm.rgb_std,
-        depth_norm=norm.depth_norm(),
+        depth_norm=norm.depth_norm(), run_dir=run.dir,
     )
     log(f"export: wrote {manifest}")
     return True

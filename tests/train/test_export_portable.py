@@ -91,8 +91,14 @@ def test_the_shipped_models_name_no_machine_path():
 
 def test_the_shipped_stage2_applies_the_instance_part_once():
     """Multiply-adds of the shipped stage 2 (N = 512): the first design's 732.2 M less, in each of
-    the four decoders, the 262 per-instance channels times 128 outputs at every point but once."""
+    the four decoders, the 262 per-instance channels times 128 outputs at every point but once;
+    with the per-instance input normalisation the lift's first layer takes 17 inputs, not 10."""
     from benchmarks.speed import stage_macs
+    from export.nets.point_inputs import NORMALIZED_DIM
+    from transnet_infer.models import load_manifest
 
     n, per_instance, hidden = 512, 256 + 6, 128
-    assert stage_macs(default_model_dir())["stage2"] == 732_235_520 - 4 * (n - 1) * per_instance * hidden
+    norm = load_manifest(default_model_dir()).provenance.get("training", {}).get("stage2", {}).get("input_norm")
+    lift_inputs = NORMALIZED_DIM if norm == "instance" else 10
+    assert stage_macs(default_model_dir())["stage2"] == (732_235_520 - 4 * (n - 1) * per_instance * hidden
+                                                         + (lift_inputs - 10) * hidden * n)

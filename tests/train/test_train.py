@@ -399,6 +399,9 @@ def test_recipe_all_steps_on_the_tiny_set(tiny, tmp_path):
     manifest = json.loads((run / "models_no_normals" / "manifest.json").read_text())
     assert manifest["provenance"]["active_point_features"] == list(s2.FEATURE_SETS["no_normals"])
     assert manifest["patch_size"] == P and manifest["provenance"]["trained"] is True
+    # Provenance paths are relative to the run folder, wherever the command ran from.
+    assert manifest["provenance"]["command"].endswith("--run-dir . --features no_normals")
+    assert "/tmp/" not in (run / "models_no_normals" / "manifest.json").read_text()
     train_ids = sorted(json.loads((run / "cache" / "train" / "index.json").read_text())["object_ids"])
     expected = category_mean_sizes(root, object_ids=train_ids)
     for c in manifest["categories"]:
