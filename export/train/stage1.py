@@ -115,7 +115,6 @@ class FrozenStatistics(nn.Module):
     def __init__(self, net: nn.Module):
         super().__init__()
         self.net = net
-        self.config = net.config
 
     def train(self, mode: bool = True) -> FrozenStatistics:
         super().train(mode)
