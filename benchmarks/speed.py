@@ -25,13 +25,22 @@ quantised by export/quantize.py on the example scene (12 patches: a speed measur
 accuracy one).
 
 Reported: median, quartiles and min/max of the whole call and of each part (FrameEstimate.timings);
-the share of the call outside the two graphs; ratios against onnxruntime fp32, OpenVINO bf16
-against torch bf16, busy against idle; multiply-adds of each stage counted from the ONNX graphs
-(Conv, MatMul, Gemm; shapes from ONNX shape inference) and the rate reached, as a fraction of the
-machine's matrix-product rate at that stage's precision (fp32, bf16, int8: the best of onnxruntime,
-numpy, OpenVINO and torch on a 2048 x 2048 product here); ``import`` and ``Estimator()`` times per
-pipeline; ``transnet-infer predict`` frames/s; and, with ``--memory-frames``, RSS over that many
-consecutive frames in a process without torch, for onnxruntime fp32 and OpenVINO bf16.
+the time inside the two graphs and the time and share of the call outside them (below); ratios
+against onnxruntime fp32, OpenVINO bf16 against torch bf16, busy against idle; multiply-adds of
+each stage counted from the ONNX graphs (Conv, MatMul, Gemm; shapes from ONNX shape inference)
+and the rate reached, as a fraction of the machine's matrix-product rate at that stage's
+precision (fp32, bf16, int8: the best of onnxruntime, numpy, OpenVINO and torch on a 2048 x 2048
+product here); ``import`` and ``Estimator()`` times per pipeline; ``transnet-infer predict``
+frames/s; and, with ``--memory-frames``, RSS over that many consecutive frames in a process
+without torch, for onnxruntime fp32 and OpenVINO bf16.
+
+Graph time is measured directly: each pipeline's model set is wrapped so that every graph call
+(``run``, one per stage, all its chunks) is timed, and the calls of one ``estimate`` are added up
+("graphs"). "outside graphs" is, per call, the total less that sum: the Python and NumPy work of
+the SDK (input checks, crop, stage-1 input normalisation and its undoing, point sampling and
+features, rotation, results). The parts ``stage1`` and ``stage2`` of FrameEstimate.timings
+include NumPy work around their graph (normalisation, stacking), so total less those two parts
+would understate it.
 
 ``--pin-malloc`` fixes glibc malloc's mmap and trim thresholds (``mallopt``) before the pipelines
 are built. By default glibc returns large freed blocks to the OS and adapts the thresholds as it
@@ -75,6 +84,8 @@ EXAMPLE = REPO / "examples" / "synthetic_scene"
 INSTANCE_COUNTS = (1, 3, 6)
 DISC_RADIUS_PX = 40
 PARTS = ("crop", "stage1", "points", "stage2", "rotation", "total")
+# Measured here, not in FrameEstimate.timings: the seconds inside the graphs, and the rest of the call.
+GRAPHS, OUTSIDE, OUTSIDE_SHARE = "graphs", "outside_graphs", "outside_graphs_share"
 PIPELINES = ("onnxruntime-fp32", "onnxruntime-int8", "openvino-fp32", "openvino-bf16", "openvino-int8",
              "torch-fp32", "torch-bf16")
 REFERENCE = "onnxruntime-fp32"
@@ -268,7 +279,36 @@ def build_pipelines(names: Sequence[str], folder: Path, folder8: Path | None, th
         else:
             out[name] = Estimator(folder8 if precision == "int8" else folder, threads=threads, backend=backend,
                                   precision=precision)
+    for est in out.values():
+        est._models = GraphClock(est._models)
     return out
+
+
+class GraphClock:
+    """A pipeline's model set (ModelSet or TorchModels) whose graph calls add up their wall time.
+
+    ``seconds`` grows by the duration of every ``run`` (one call per stage, all its chunks); the
+    caller sets it to 0 before an ``estimate`` and reads the frame's graph time after it. Every
+    other attribute is the wrapped model set's, so the Estimator works unchanged.
+    """
+
+    def __init__(self, models):
+        self.models = models
+        self.seconds = 0.0
+
+    def __getattr__(self, name: str):
+        # Called only for names the clock lacks; special names stay its own, so that copying or
+        # pickling a clock never recurses through a ``models`` not yet set.
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(self.models, name)
+
+    def run(self, stage: str, feeds: Mapping[str, np.ndarray], chunk: int) -> dict[str, np.ndarray]:
+        start = time.perf_counter()
+        try:
+            return self.models.run(stage, feeds, chunk)
+        finally:
+            self.seconds += time.perf_counter() - start
 
 
 def pin_malloc() -> dict[str, int]:
@@ -302,31 +342,39 @@ def competing_process(on: bool):
 
 
 def time_frames(pipelines: Mapping[str, object], frames: Mapping[int, BenchFrame], repeats: int) -> dict:
-    """Per frame and pipeline: timings of every part, and peak RSS during the calls.
+    """Per frame and pipeline: timings of every part, the graphs' time, and peak RSS during the calls.
 
     The pipelines' calls alternate within each repeat, so that load on the machine hits them alike.
+    The pipelines' model sets are :class:`GraphClock` objects (:func:`build_pipelines`); per call,
+    ``graphs`` is their time and ``outside_graphs`` the total less it (also as a share of the total).
     """
     results = {}
     peak_ok = reset_peak_rss()
     for n, f in frames.items():
-        samples = {name: {p: [] for p in PARTS} for name in pipelines}
+        samples = {name: {p: [] for p in (*PARTS, GRAPHS, OUTSIDE, OUTSIDE_SHARE)} for name in pipelines}
         peaks = {name: [] for name in pipelines}
         growth = {name: [] for name in pipelines}
         for r in range(WARMUP + repeats):
             for name, est in pipelines.items():
                 before = rss_mib()
                 reset_peak_rss()
+                est._models.seconds = 0.0
                 res = est.estimate(f.rgb, f.depth, f.K, f.label, f.categories)
                 if r < WARMUP:
                     continue
                 for p in PARTS:
                     samples[name][p].append(res.timings[p])
+                graphs, total = est._models.seconds, res.timings["total"]
+                samples[name][GRAPHS].append(graphs)
+                samples[name][OUTSIDE].append(total - graphs)
+                samples[name][OUTSIDE_SHARE].append((total - graphs) / total)
                 peaks[name].append(peak_rss_mib())
                 growth[name].append(peaks[name][-1] - before)
         results[n] = {
             name: {"parts": {p: summary(v) for p, v in samples[name].items()},
                    "peak_rss_mib": max(peaks[name]), "peak_rss_per_call_mib": max(growth[name]),
-                   "peak_rss_reset": peak_ok, "samples_total_s": samples[name]["total"]}
+                   "peak_rss_reset": peak_ok, "samples_total_s": samples[name]["total"],
+                   "samples_graphs_s": samples[name][GRAPHS]}
             for name in pipelines
         }
     return results
@@ -678,17 +726,17 @@ def report(r: Mapping) -> str:
         lines.append(f"torch (weights from the graphs) against onnxruntime fp32: largest difference "
                      f"{r['parity_max_abs']:.2g} in t, R, size")
     for cond, frames in r["frames"].items():
-        lines += ["", f"### {cond}: ms, median [quartiles] of {r['repeats']} calls", "",
-                  "| instances | pipeline | crop | stage 1 | points | stage 2 | rotation | total | outside graphs "
-                  "| x onnxruntime fp32 |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        lines += ["", f"### {cond}: ms, median [quartiles] of {r['repeats']} calls; graphs: the time inside the "
+                  "two graphs; outside graphs: the median over calls of total - graphs (and of its share)", "",
+                  "| instances | pipeline | crop | stage 1 | points | stage 2 | rotation | graphs | total "
+                  "| outside graphs | x onnxruntime fp32 |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
         rat = r["ratios"][cond]["speedup_over_onnxruntime_fp32"]
         for n, per in frames.items():
             for name, res in per.items():
-                total = _med(res, "total")
-                outside = (total - _med(res, "stage1") - _med(res, "stage2")) / total
-                cells = [f"{1e3 * _med(res, p):.1f}" for p in PARTS[:-1]]
+                cells = [f"{1e3 * _med(res, p):.1f}" for p in (*PARTS[:-1], GRAPHS)]
                 lines.append(f"| {n} | {name} | " + " | ".join(cells) + f" | {_ms(res['parts']['total'])} | "
-                             f"{100 * outside:.1f} % | {rat.get(n, {}).get(name, float('nan')):.2f} |")
+                             f"{1e3 * _med(res, OUTSIDE):.1f} ({100 * _med(res, OUTSIDE_SHARE):.1f} %) | "
+                             f"{rat.get(n, {}).get(name, float('nan')):.2f} |")
         for n, v in r["ratios"][cond]["openvino_bf16_over_torch_bf16"].items():
             lines.append(f"openvino-bf16 against torch-bf16 at {n} instance(s): {v:.2f}x")
     if "busy_over_idle" in r:
