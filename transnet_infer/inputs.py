@@ -22,6 +22,10 @@ K_BOTTOM_ROW_TOLERANCE = 1e-6
 # A principal point more than this many image sizes outside the image is refused: no real lens
 # puts it there, and it is the mark of a K of another image size or with swapped entries.
 PRINCIPAL_POINT_MARGIN = 1.0
+# Floating dtypes whose every value float64 holds exactly: cast straight to float32, they round as
+# their float64 value does.
+_FLOAT64_EXACT = (np.dtype(np.float16), np.dtype(np.float32), np.dtype(np.float64))
+_FLOAT32_MAX = np.finfo(np.float32).max
 
 
 def is_integer(value: Any) -> bool:
@@ -81,17 +85,46 @@ def check_depth(depth: Any, shape: tuple[int, int], depth_unit: Any, name: str =
         raise InputError(
             "depth_unit", f"is required for integer depth (dtype {depth.dtype}); e.g. 0.001 for millimetres"
         )
-    # In place on one float64 copy: an 8K frame's depth is 265 MB in float64, so temporaries count.
-    d = depth.astype(np.float64)
-    if depth_unit is not None:
-        d *= float(depth_unit)
-    with np.errstate(invalid="ignore", over="ignore"):
-        d[~(np.isfinite(d) & (d > 0))] = 0.0
-        metres = d.astype(np.float32)
-    # A depth beyond float32 becomes inf: invalid like any other.
-    metres[~np.isfinite(metres)] = 0.0
-    if not metres.any():
+    metres = _metres(depth, depth_unit)
+    # Valid: > 0 and finite (NaN fails both comparisons); everything else becomes +0.
+    valid = metres > 0
+    valid &= metres <= _FLOAT32_MAX
+    metres[~valid] = 0.0
+    if not valid.any():
         raise InputError(name, "has no valid pixel (all zero, NaN, inf or negative)")
+    return metres
+
+
+def _metres(depth: np.ndarray, depth_unit: float | None) -> np.ndarray:
+    """``depth`` (times ``depth_unit``) as float32 metres: the float64 value rounded once to float32.
+
+    Parameters
+    ----------
+    depth : numpy.ndarray
+        Floating-point metres, or raw units of any numeric dtype when ``depth_unit`` is given.
+    depth_unit : float or None
+        Metres per raw unit, checked positive; None: the values are metres.
+
+    Returns
+    -------
+    numpy.ndarray, float32, the shape of depth
+        NaN, inf and signs are kept; a value beyond the float32 range becomes inf, one too small
+        for it 0 (:func:`check_depth` then holds them all invalid).
+
+    Notes
+    -----
+    Neither path holds a float64 copy of the frame (an 8K frame's depth is 265 MB in float64): a
+    float that float64 holds exactly is cast straight to float32, which rounds it as the float64
+    value would be; a product is computed in float64 inside the ufunc's buffer and rounded as it
+    is written.
+    """
+    metres = np.empty(depth.shape, np.float32)
+    with np.errstate(over="ignore", invalid="ignore"):
+        if depth_unit is None and depth.dtype in _FLOAT64_EXACT:
+            np.copyto(metres, depth, casting="same_kind")
+        else:
+            unit = 1.0 if depth_unit is None else float(depth_unit)
+            np.multiply(depth, unit, out=metres, dtype=np.float64, casting="same_kind")
     return metres
 
 

@@ -2,11 +2,23 @@
 
 from __future__ import annotations
 
+import tracemalloc
+import warnings
+
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from transnet_infer.errors import InputError
-from transnet_infer.inputs import K_BOTTOM_ROW_TOLERANCE, check_int, check_intrinsics, is_integer, is_number
+from transnet_infer.inputs import (
+    K_BOTTOM_ROW_TOLERANCE,
+    check_depth,
+    check_int,
+    check_intrinsics,
+    is_integer,
+    is_number,
+)
 
 H, W = 48, 64
 K = np.array([[60.0, 0.0, 32.0], [0.0, 60.0, 24.0], [0.0, 0.0, 1.0]])
@@ -120,3 +132,82 @@ def test_depth_out_of_range_names_the_depths_found_and_the_likely_unit(est, fram
     assert "found span [800, 800] m" in msg and "depth_unit 1.0" in msg and "0.001" in msg
     with pytest.raises(InputError, match=r"found span \[0\.0008, 0\.0008\] m.*nearer"):
         est.stage1(rgb, depth_mm, label, {3: "bowl"}, depth_unit=1e-6)
+
+
+# ---- check_depth against the float64 computation it replaced, bit for bit ----------------------
+
+
+def depth_reference(depth: np.ndarray, depth_unit) -> np.ndarray:
+    """The depth in metres as check_depth computed it on a float64 copy of the whole frame."""
+    d = depth.astype(np.float64)
+    with np.errstate(invalid="ignore", over="ignore"):
+        if depth_unit is not None:
+            d *= float(depth_unit)
+        d[~(np.isfinite(d) & (d > 0))] = 0.0
+        metres = d.astype(np.float32)
+    metres[~np.isfinite(metres)] = 0.0
+    return metres
+
+
+def _same_bits(a: np.ndarray, b: np.ndarray) -> None:
+    assert a.dtype == b.dtype == np.float32 and a.shape == b.shape
+    np.testing.assert_array_equal(a.view(np.uint32), b.view(np.uint32))
+
+
+SPECIAL = [0.0, -0.0, -1.0, np.nan, np.inf, -np.inf, 1e-46, 1e-45, 0.8, 3.4028235e38]
+SPECIAL64 = SPECIAL + [1e-300, -1e-300, 3.4028235677973366e38, 3.5e38, 1e300, 0.1, 1 / 3]
+
+
+@settings(deadline=None, derandomize=True, max_examples=150)
+@given(st.sampled_from([np.float16, np.float32, np.float64]), st.sampled_from([None, 0.001, 1.0, 1e-30, 1e30]),
+       st.data())
+def test_float_depth_in_metres_is_the_float64_computation_bit_for_bit(dtype, depth_unit, data):
+    values = st.one_of(st.sampled_from(SPECIAL64 if dtype == np.float64 else SPECIAL),
+                       st.floats(-2.0, 10.0, width=16 if dtype == np.float16 else 64))
+    with np.errstate(over="ignore"):
+        depth = np.array(data.draw(st.lists(values, min_size=12, max_size=12)), dtype=dtype).reshape(3, 4)
+    depth.flat[0] = 0.5  # one valid pixel: a map without any is refused
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        got = check_depth(depth, (3, 4), depth_unit)
+    _same_bits(got, depth_reference(depth, depth_unit))
+    assert np.all(got >= 0) and not np.any(np.signbit(got)) and np.all(np.isfinite(got))
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.int16, np.int32, np.int64, np.uint64])
+@pytest.mark.parametrize("depth_unit", [0.001, 1.0, 1 / 3, 1e-40, 1e35])
+def test_integer_depth_times_its_unit_is_the_float64_computation_bit_for_bit(dtype, depth_unit):
+    info = np.iinfo(dtype)
+    rng = np.random.default_rng(int(np.log10(depth_unit) * 7) % 1000)
+    depth = rng.integers(info.min, info.max, (5, 6), dtype=dtype, endpoint=True)
+    depth.flat[:4] = [0, 1, info.max, info.min]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        try:
+            got = check_depth(depth, (5, 6), depth_unit)
+        except InputError:  # e.g. 1e-40 m per unit: every value underflows float32
+            assert not depth_reference(depth, depth_unit).any()
+            return
+    _same_bits(got, depth_reference(depth, depth_unit))
+
+
+def test_depth_beyond_float32_or_below_its_smallest_value_is_invalid():
+    depth = np.array([[1e300, 3.5e38, 3.4028234663852886e38], [1e-300, -1e-300, 0.8]])
+    got = check_depth(depth, (2, 3), None)
+    _same_bits(got, np.float32([[0.0, 0.0, 3.4028234663852886e38], [0.0, 0.0, 0.8]]))
+    _same_bits(check_depth(np.uint16([[1000, 1]]), (1, 2), 1e36), np.float32([[0.0, 1e36]]))  # 1e39 m: inf
+    with pytest.raises(InputError, match="no valid pixel"):
+        check_depth(np.array([[1e300, -0.0, np.nan]]), (1, 3), None)
+
+
+def test_check_depth_does_not_copy_the_frame_in_float64():
+    """docs/RELIABILITY.md: an 8K frame's float64 copy is 265 MB; the conversion needs none."""
+    depth = np.full((1000, 1000), 800, np.uint16)
+    depth[::7] = 0
+    for source, unit in ((depth, 0.001), (depth.astype(np.float64) / 1000, None), (depth / 1000, 1.0)):
+        tracemalloc.start()
+        check_depth(source, source.shape, unit)
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        # The float32 result (4 MB) and two boolean maps (1 MB each); a float64 copy alone is 8 MB.
+        assert peak < 7e6, (source.dtype, unit, peak)
