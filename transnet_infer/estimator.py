@@ -251,7 +251,7 @@ class Estimator:
         requests, skipped = self._requests(masks, categories, None, shape, _cropper(self.manifest, rgb, depth_m))
         if not requests:
             return (), tuple(skipped)
-        depth_c, normals = self._stage1(requests, depth_m)
+        depth_c, normals = self._stage1(requests, depth_m, np.stack([r.rgb for r in requests]))
         patches = tuple(
             InstancePatches.make(r.object_id, r.category.name, r.box, r.mask, r.depth, depth_c[i], normals[i])
             for i, r in enumerate(requests)
@@ -260,19 +260,23 @@ class Estimator:
 
     def _run(self, requests: list[_Request], depth_m, K, timings):
         t0 = time.perf_counter()
+        rgb_p = np.stack([r.rgb for r in requests])
         # Maps given by the caller are given for every request of the call, or for none.
         given_depth, given_normals = requests[0].given_depth is not None, requests[0].given_normals is not None
         if not (given_depth and given_normals):
-            depth_c, normals = self._stage1(requests, depth_m)
+            depth_c, normals = self._stage1(requests, depth_m, rgb_p)
         if given_depth:
             depth_c = np.stack([r.given_depth for r in requests])
         if given_normals:
             normals = np.stack([r.given_normals for r in requests])
         timings["stage1"] = time.perf_counter() - t0
-        return self._stage2(requests, depth_c, normals, K, timings)
+        return self._stage2(requests, rgb_p, depth_c, normals, K, timings)
 
-    def _stage1(self, requests: list[_Request], depth_m) -> tuple[np.ndarray, np.ndarray]:
-        """Completed depth (n, P, P) metres and normals (n, P, P, 3) of the requests' patches."""
+    def _stage1(self, requests: list[_Request], depth_m, rgb_p) -> tuple[np.ndarray, np.ndarray]:
+        """Completed depth (n, P, P) metres and normals (n, P, P, 3) of the requests' patches.
+
+        ``rgb_p`` holds their RGB patches, stacked (n, P, P, 3).
+        """
         m = self.manifest
         dn = m.depth_norm
         depth_p = np.stack([r.depth for r in requests])
@@ -286,45 +290,40 @@ class Estimator:
         d_norm, lo, hi = normalize.normalize_depth(
             depth_p, dn.range_min, dn.range_max, dn.margin, dn.min_span, fallback=fallback
         )
-        rgb_n = normalize.normalize_rgb(np.stack([r.rgb for r in requests]), m.rgb_mean, m.rgb_std)
+        rgb_n = normalize.normalize_rgb(rgb_p, m.rgb_mean, m.rgb_std)
         feeds = {"rgb": rgb_n, "depth": d_norm[:, None]}
         out1 = self._models.run("stage1", feeds, self.chunk_size)
         depth_c = normalize.denormalize_depth(out1["depth_out"][:, 0], lo, hi)
         return depth_c, np.transpose(out1["normals"], (0, 2, 3, 1))
 
-    def _stage2(self, requests: list[_Request], depth_c, normals, K, timings):
-        m = self.manifest
+    def _stage2(self, requests: list[_Request], rgb_p, depth_c, normals, K, timings):
         t0 = time.perf_counter()
-        keep, feats, xyzs, priors, skipped = [], [], [], [], []
-        n_cat = len(m.categories)
+        samplable = _samplable(np.stack([r.mask for r in requests]), depth_c, normals,
+                               unit_normals=requests[0].given_normals is not None)
+        kept, indices, skipped = [], [], []
         for i, r in enumerate(requests):
-            ok = r.mask & (depth_c[i] > 0) & np.isfinite(depth_c[i]) & np.isfinite(normals[i]).all(axis=-1)
-            if r.given_normals is not None:
-                ok &= np.abs(np.linalg.norm(normals[i], axis=-1) - 1.0) < 0.1
-            if not ok.any():
+            if not samplable[i].any():
                 skipped.append(
                     SkippedInstance(r.object_id, r.category.name,
                                     "no pixel of the mask has a positive completed depth and a finite unit normal")
                 )
                 continue
-            idx = points.sample_indices(ok, self.num_points, self.seed, r.object_id)
-            u, v = r.box.patch_pixel_centres()
-            f, xyz = points.point_cloud(r.rgb, depth_c[i], normals[i], u, v, K, idx)
-            prior = points.translation_prior(xyz)
-            keep.append(r)
-            feats.append(f)
-            xyzs.append(xyz - prior)
-            priors.append(prior)
+            kept.append(i)
+            indices.append(points.sample_indices(samplable[i], self.num_points, self.seed, r.object_id))
+        keep = [requests[i] for i in kept]
+        if keep:
+            feats, xyz = points.point_clouds(rgb_p, depth_c, normals, kept, [r.box for r in keep], K,
+                                             np.stack(indices))
+            priors = points.translation_prior(xyz)
+            xyz -= priors[:, None]
         timings["points"] = time.perf_counter() - t0
         if not keep:
             return [], skipped
 
         t0 = time.perf_counter()
-        onehot = np.zeros((len(keep), n_cat), dtype=np.float32)
+        onehot = np.zeros((len(keep), len(self.manifest.categories)), dtype=np.float32)
         onehot[np.arange(len(keep)), [r.category.id - 1 for r in keep]] = 1.0
-        out2 = self._models.run(
-            "stage2", {"points": np.stack(feats), "xyz": np.stack(xyzs), "category": onehot}, self.chunk_size
-        )
+        out2 = self._models.run("stage2", {"points": feats, "xyz": xyz, "category": onehot}, self.chunk_size)
         timings["stage2"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -384,6 +383,16 @@ def _cropper(m: Manifest, rgb: np.ndarray, depth_m: np.ndarray, given_depth: np.
         )
 
     return cropped
+
+
+def _samplable(masks: np.ndarray, depth_c: np.ndarray, normals: np.ndarray, unit_normals: bool) -> np.ndarray:
+    """(n, P, P) pixels stage 2 may sample: inside the mask, with a finite completed depth > 0 and a
+    finite normal, of unit length within 10 % with ``unit_normals`` (maps given by the caller, where
+    an unannotated pixel is 0)."""
+    ok = masks & (depth_c > 0) & np.isfinite(depth_c) & np.isfinite(normals).all(axis=-1)
+    if unit_normals:
+        ok &= np.abs(np.linalg.norm(normals, axis=-1) - 1.0) < 0.1
+    return ok
 
 
 def _out_of_range(depth_m: np.ndarray, range_min: float, range_max: float) -> str:

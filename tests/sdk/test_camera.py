@@ -11,7 +11,7 @@ from hypothesis.extra.numpy import arrays
 
 from transnet_infer.errors import InputError
 from transnet_infer.geometry import project
-from transnet_infer.pipeline.camera import backproject, pixel_rays
+from transnet_infer.pipeline.camera import backproject, pixel_rays, rays_and_points
 
 
 @st.composite
@@ -107,3 +107,16 @@ def test_points_behind_the_camera_project_to_nan():
     u, v = project(K, [[0.1, 0.2, 1.0], [0.1, 0.2, 0.0], [0.1, 0.2, -1.0]])
     assert np.isfinite(u[0]) and np.isfinite(v[0])
     assert np.all(np.isnan(u[1:])) and np.all(np.isnan(v[1:]))
+
+
+@settings(deadline=None, derandomize=True)
+@given(intrinsics(skew=True), points_in_front())
+def test_rays_and_points_are_pixel_rays_and_backproject_bit_for_bit(K, P):
+    u, v = cv2_project(K, P)
+    z = P[:, 2]
+    rays, points = rays_and_points(K, u, v, z)
+    np.testing.assert_array_equal(rays.view(np.uint64), pixel_rays(K, u, v).view(np.uint64))
+    np.testing.assert_array_equal(points.view(np.uint64), backproject(K, u, v, z).view(np.uint64))
+    # Broadcast like backproject: one depth for every pixel.
+    _, flat = rays_and_points(K, u, v, 1.0)
+    np.testing.assert_array_equal(flat.view(np.uint64), backproject(K, u, v, 1.0).view(np.uint64))

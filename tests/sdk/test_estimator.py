@@ -215,6 +215,30 @@ def test_given_maps_with_no_valid_pixel_skip_the_instance(est, frame):
     assert r.instances == () and {s.object_id for s in r.skipped} == {3, 7}
 
 
+def test_an_instance_skipped_before_stage_two_leaves_the_others_unchanged(est, frame, monkeypatch):
+    """Stage 2 gathers the points of the kept instances only: the same inputs, bit for bit, as a
+    frame without the skipped one (its given depth has no valid pixel)."""
+    rgb, depth, label = frame
+    given = np.full((H, W), 0.85, np.float32)
+    given[label == 3] = 0.0
+    normals = np.zeros((H, W, 3), np.float32)
+    normals[..., 2] = -1.0
+    maps = {"completed_depth": given, "normals": normals}  # no stage 1: its batch is not the same
+    calls = _recording(est, monkeypatch)
+    both = est.estimate(rgb, depth, K, label, {3: "water_cup", 7: "container"}, **maps)
+    alone = est.estimate(rgb, depth, K, label, {7: "container"}, **maps)
+    assert [s.object_id for s in both.skipped] == [3] and "positive completed depth" in both.skipped[0].reason
+    assert [e.object_id for e in both.instances] == [e.object_id for e in alone.instances] == [7]
+    assert [stage for stage, _ in calls] == ["stage2", "stage2"]
+    feeds_both, feeds_alone = calls[0][1], calls[1][1]
+    for name in ("points", "xyz", "category"):
+        np.testing.assert_array_equal(feeds_both[name], feeds_alone[name])
+    a, b = both.instances[0], alone.instances[0]
+    np.testing.assert_array_equal(a.R, b.R)
+    np.testing.assert_array_equal(a.t, b.t)
+    np.testing.assert_array_equal(a.size, b.size)
+
+
 @pytest.mark.parametrize(
     ("kwargs", "argument"),
     [

@@ -19,16 +19,6 @@ def valid_pixels(mask_patch, depth_patch) -> np.ndarray:
     return np.asarray(mask_patch, dtype=bool) & np.isfinite(d) & (d > 0)
 
 
-def batch_point_clouds(rgb, depth, normals, masks, u, v, K, n, seed, keys):
-    """Features, xyz and indices of B instances gathered at once, through flat offsets into the batch."""
-    b, p = depth.shape[:2]
-    indices = np.stack([sample_indices(valid_pixels(masks[i], depth[i]), n, seed, keys[i]) for i in range(b)])
-    offsets = (np.arange(b, dtype=np.int64) * p * p)[:, None]
-    flat = (rgb.reshape(-1, 3), depth.reshape(-1), normals.reshape(-1, 3), u.reshape(-1), v.reshape(-1))
-    features, xyz = points._gather(*flat, K, indices + offsets)
-    return features, xyz, indices
-
-
 def random_valid(p: int, fraction: float, seed: int) -> np.ndarray:
     return np.random.default_rng(seed).random((p, p)) < fraction
 
@@ -140,29 +130,33 @@ def test_point_cloud_of_a_plane(scene):
     assert np.all(np.sum(rays * features[:, 4:7], axis=1) <= 0)  # normals face the camera
 
 
-def test_gathering_a_batch_equals_the_single_instance_path():
-    rng = np.random.default_rng(11)
-    b, p, n = 3, 16, 50
-    K = np.array([[600.0, 0.0, 320.0], [0.0, 590.0, 240.0], [0.0, 0.0, 1.0]])
-    boxes = [CropBox(300.0 + 20 * i, 200.0 - 10 * i, 40.0 + 5 * i, p) for i in range(b)]
-    uv = [box.patch_pixel_centres() for box in boxes]
-    u = np.stack([x[0] for x in uv])
-    v = np.stack([x[1] for x in uv])
+@settings(deadline=None, derandomize=True, max_examples=30)
+@given(st.integers(0, 2**31), st.integers(1, 5), st.integers(1, 80), st.integers(4, 20))
+def test_point_clouds_of_a_batch_are_those_of_each_patch_bit_for_bit(seed, b, n, p):
+    """point_clouds, on any subset of a batch and a channels-first normal map's view, against
+    point_cloud with each box's (P, P) grids of pixel centres."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[rng.uniform(100, 900), rng.uniform(-5, 5), 320.0], [0.0, rng.uniform(100, 900), 240.0], [0, 0, 1]])
+    boxes = [CropBox(rng.uniform(-50, 700), rng.uniform(-50, 500), rng.uniform(3, 400), p) for _ in range(b)]
     rgb = rng.integers(0, 256, (b, p, p, 3), dtype=np.uint8)
-    depth = rng.uniform(0.5, 1.5, (b, p, p)).astype(np.float32)
-    depth[1, :, :12] = 0.0  # instance 1 has few valid pixels: sampled with replacement
-    normals = rng.normal(size=(b, p, p, 3)).astype(np.float32)
-    masks = rng.random((b, p, p)) < 0.5
-    keys = [41, 7, 12]
-    features, xyz_b, indices = batch_point_clouds(rgb, depth, normals, masks, u, v, K, n, seed=3, keys=keys)
-    assert features.shape == (b, n, 10) and xyz_b.shape == (b, n, 3)
-    for i in range(b):
-        idx = sample_indices(valid_pixels(masks[i], depth[i]), n, 3, keys[i])
-        np.testing.assert_array_equal(indices[i], idx)
-        f, xyz = point_cloud(rgb[i], depth[i], normals[i], u[i], v[i], K, idx)
-        np.testing.assert_array_equal(features[i], f)
-        np.testing.assert_array_equal(xyz_b[i], xyz)
-        np.testing.assert_allclose(translation_prior(xyz_b)[i], xyz.mean(axis=0), rtol=1e-12)
+    depth = rng.uniform(0.2, 3.0, (b, p, p)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.3] = 0.0
+    normals = rng.normal(size=(b, 3, p, p)).astype(np.float32).transpose(0, 2, 3, 1)  # as stage 1 returns them
+    masks = rng.random((b, p, p)) < 0.6
+    patches = [i for i in range(b) if valid_pixels(masks[i], depth[i]).any() and rng.random() < 0.8]
+    if not patches:
+        return
+    keys = rng.integers(0, 1000, b)
+    idx = np.stack([sample_indices(valid_pixels(masks[i], depth[i]), n, 3, keys[i]) for i in patches])
+    features, xyz = points.point_clouds(rgb, depth, normals, patches, [boxes[i] for i in patches], K, idx)
+    assert features.shape == (len(patches), n, 10) and features.dtype == np.float32
+    assert xyz.shape == (len(patches), n, 3) and xyz.dtype == np.float64
+    for row, i in enumerate(patches):
+        u, v = boxes[i].patch_pixel_centres()
+        f, x = point_cloud(rgb[i], depth[i], normals[i], u, v, K, idx[row])
+        np.testing.assert_array_equal(features[row].view(np.uint32), f.view(np.uint32))
+        np.testing.assert_array_equal(xyz[row].view(np.uint64), x.view(np.uint64))
+        np.testing.assert_array_equal(translation_prior(xyz)[row].view(np.uint64), translation_prior(x).view(np.uint64))
 
 
 def test_normals_facing_away_are_flipped_toward_the_camera():

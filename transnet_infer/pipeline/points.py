@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError
-from .camera import backproject, pixel_rays
+from .camera import rays_and_points
 
 POINT_FEATURES = ("r", "g", "b", "depth", "nx", "ny", "nz", "rx", "ry", "rz")
 
@@ -54,26 +54,22 @@ def sample_indices(valid, n: int, seed: int, key: int) -> np.ndarray:
     return rng.permutation(np.concatenate([candidates, extra])).astype(np.int64)
 
 
-def _gather(rgb, depth, normals, u, v, K, flat):
-    """Features and xyz of flat indices into (M, ...) arrays; result shapes flat.shape + (10|3,)."""
-    d = depth[flat]
-    uu = u[flat]
-    vv = v[flat]
-    rays = pixel_rays(K, uu, vv)
-    n = normals[flat].astype(np.float64)
+def _features(rgb, depth, normals, u, v, K):
+    """Features (S + (10,)) and xyz (S + (3,)) of sampled pixels, each argument of shape S (+ (3,)).
+
+    rgb uint8, depth metres, normals, and the image coordinates (u, v) of the pixel centres.
+    """
+    rays, xyz = rays_and_points(K, u, v, np.asarray(depth, dtype=np.float64))
+    n = normals.astype(np.float64)
     # docs/SPEC.md §1.6 orients normals toward the camera (n . ray <= 0); the normal network only learns
     # that, so a normal it returns facing away is flipped rather than passed on.
     n = np.where((n * rays).sum(axis=-1, keepdims=True) > 0, -n, n)
-    features = np.concatenate(
-        [
-            rgb[flat].astype(np.float32) / np.float32(255.0),
-            d[..., None].astype(np.float32),
-            n.astype(np.float32),
-            rays.astype(np.float32),
-        ],
-        axis=-1,
-    )
-    return features, backproject(K, uu, vv, d.astype(np.float64))
+    features = np.empty(np.shape(depth) + (len(POINT_FEATURES),), np.float32)
+    np.divide(rgb, np.float32(255.0), out=features[..., 0:3], dtype=np.float32)
+    features[..., 3] = depth
+    features[..., 4:7] = n
+    features[..., 7:10] = rays
+    return features, xyz
 
 
 def point_cloud(rgb_patch, depth_patch, normals, u, v, K, idx) -> tuple[np.ndarray, np.ndarray]:
@@ -104,8 +100,45 @@ def point_cloud(rgb_patch, depth_patch, normals, u, v, K, idx) -> tuple[np.ndarr
     xyz : numpy.ndarray, (n, 3), float64
         Back-projected points, camera frame, metres.
     """
-    flat = (np.asarray(a).reshape(-1, *np.shape(a)[2:]) for a in (rgb_patch, depth_patch, normals, u, v))
-    return _gather(*flat, K, np.asarray(idx))
+    idx = np.asarray(idx)
+    rgb, depth, normals, u, v = (np.asarray(a).reshape(-1, *np.shape(a)[2:])[idx]
+                                 for a in (rgb_patch, depth_patch, normals, u, v))
+    return _features(rgb, depth, normals, u, v, K)
+
+
+def point_clouds(rgb, depth, normals, patches, boxes, K, idx) -> tuple[np.ndarray, np.ndarray]:
+    """The point clouds of several patches of a batch at once; each equals :func:`point_cloud`'s.
+
+    Only the sampled pixels are read, and their image coordinates are computed from the boxes,
+    without the (P, P) grids of pixel centres: per point the same float64 operations as
+    ``CropBox.patch_pixel_centres``, so the clouds are those of :func:`point_cloud` bit for bit.
+
+    Parameters
+    ----------
+    rgb : array_like, (B, P, P, 3), uint8
+    depth : array_like, (B, P, P)
+        Completed depth, metres.
+    normals : array_like, (B, P, P, 3)
+        Unit normals, camera frame (channels last; a view of another layout is not copied).
+    patches : array_like of int, (m,)
+        The patch of the batch each cloud is drawn from.
+    boxes : sequence of m CropBox
+        Their crop boxes.
+    K : array_like, (3, 3)
+        Intrinsics.
+    idx : array_like of int, (m, n)
+        Flat indices into each cloud's patch (:func:`sample_indices`).
+
+    Returns
+    -------
+    features : numpy.ndarray, (m, n, 10), float32
+    xyz : numpy.ndarray, (m, n, 3), float64
+    """
+    rows, cols = np.divmod(np.asarray(idx), np.shape(depth)[-1])
+    uv = [box.to_image(i, j) for box, i, j in zip(boxes, rows, cols, strict=True)]
+    at = (np.asarray(patches)[:, None], rows, cols)
+    u, v = np.stack([u for u, _ in uv]), np.stack([v for _, v in uv])
+    return _features(np.asarray(rgb)[at], np.asarray(depth)[at], np.asarray(normals)[at], u, v, K)
 
 
 def translation_prior(xyz) -> np.ndarray:
