@@ -218,3 +218,19 @@ def test_rot_z_is_vectorised():
     np.testing.assert_allclose(R[1, 0], rot_z(2.0), atol=0)
     np.testing.assert_array_equal(R[..., 2, 2], 1.0)
     assert_proper(R[1, 1])
+
+
+def test_degenerate_rows_of_a_batch_do_not_change_the_others():
+    """The perpendiculars are computed only for a batch with a degenerate row; each row's R is the
+    same bit for bit whether it comes alone or beside degenerate rows."""
+    rng = np.random.default_rng(8)
+    z, x = rng.normal(size=(2, 6, 3))
+    c_z, c_x = rng.random((2, 6))
+    z[1] = 0.0  # zero z: x is kept
+    x[3] = 0.0  # zero x: z is kept
+    x[4] = -2.5 * z[4]  # anti-parallel
+    R = rotation_from_axes(z, x, c_z, c_x)
+    for i in range(6):
+        np.testing.assert_array_equal(R[i], rotation_from_axes(z[i], x[i], c_z[i], c_x[i]))
+    regular = [0, 2, 5]
+    np.testing.assert_array_equal(R[regular], rotation_from_axes(z[regular], x[regular], c_z[regular], c_x[regular]))

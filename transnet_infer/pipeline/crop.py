@@ -124,10 +124,12 @@ def box_from_mask(mask, crop_scale: float, min_crop_px: float, patch_size: int, 
     if m.dtype != np.bool_:
         m = m != 0
     rows = np.flatnonzero(m.any(axis=1))
-    cols = np.flatnonzero(m.any(axis=0))
     if rows.size == 0:
         raise InputError("mask", "is empty (no pixel inside)")
-    u0, u1, v0, v1 = int(cols[0]), int(cols[-1]), int(rows[0]), int(rows[-1])
+    v0, v1 = int(rows[0]), int(rows[-1])
+    # The columns from the mask's rows only: a second pass over a band, not over the image.
+    cols = np.flatnonzero(m[v0 : v1 + 1].any(axis=0))
+    u0, u1 = int(cols[0]), int(cols[-1])
     cx, cy = (u0 + u1) / 2, (v0 + v1) / 2
     side = max(max(u1 - u0 + 1, v1 - v0 + 1) * float(crop_scale), float(min_crop_px))
     if jitter is not None:

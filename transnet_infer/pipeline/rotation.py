@@ -98,8 +98,11 @@ def rotation_from_axes(z, x, c_z, c_x) -> np.ndarray:
         raise InputError("z, x", f"both axes are zero at index {np.argwhere(both)[0].tolist()}")
     zh = z / np.where(zero_z, 1.0, nz)
     xh = x / np.where(zero_x, 1.0, nx)
-    zh = np.where(zero_z, _perpendicular(xh), zh)
-    xh = np.where(zero_x, _perpendicular(zh), xh)
+    # Each fallback perpendicular is computed only when some element needs it (np.where keeps the others).
+    if np.any(zero_z):
+        zh = np.where(zero_z, _perpendicular(xh), zh)
+    if np.any(zero_x):
+        xh = np.where(zero_x, _perpendicular(zh), xh)
 
     # In-plane orthonormal basis (zh, e): e is x's part perpendicular to z. Gram-Schmidt twice, so
     # e stays orthogonal to z even when x is nearly parallel to it.
@@ -108,7 +111,9 @@ def rotation_from_axes(z, x, c_z, c_x) -> np.ndarray:
     xp = xp - _dot(xp, zh) * zh
     sin_t = np.linalg.norm(xp, axis=-1, keepdims=True)
     parallel = sin_t <= _TINY
-    e = np.where(parallel, _perpendicular(zh), xp / np.where(parallel, 1.0, sin_t))
+    e = xp / np.where(parallel, 1.0, sin_t)
+    if np.any(parallel):
+        e = np.where(parallel, _perpendicular(zh), e)
     # atan2 is the clamped arccos of the construction, without its loss of precision near 0 and pi.
     theta = np.arctan2(sin_t, cos_t)
     delta = theta - np.pi / 2
