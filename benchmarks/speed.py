@@ -28,7 +28,7 @@ Reported: median, quartiles and min/max of the whole call and of each part (Fram
 the time inside the two graphs and the time and share of the call outside them (below); ratios
 against onnxruntime fp32, OpenVINO bf16 against torch bf16, busy against idle; multiply-adds of
 each stage counted from the ONNX graphs (Conv, MatMul, Gemm; shapes from ONNX shape inference)
-and the rate reached, as a fraction of the machine's matrix-product rate at that stage's
+and the rate reached inside each stage's graph, as a fraction of the machine's matrix-product rate at that stage's
 precision (fp32, bf16, int8: the best of onnxruntime, numpy, OpenVINO and torch on a 2048 x 2048
 product here); ``import`` and ``Estimator()`` times per pipeline; ``transnet-infer predict``
 frames/s; and, with ``--memory-frames``, RSS over that many consecutive frames in a process
@@ -86,6 +86,9 @@ DISC_RADIUS_PX = 40
 PARTS = ("crop", "stage1", "points", "stage2", "rotation", "total")
 # Measured here, not in FrameEstimate.timings: the seconds inside the graphs, and the rest of the call.
 GRAPHS, OUTSIDE, OUTSIDE_SHARE = "graphs", "outside_graphs", "outside_graphs_share"
+# The seconds inside each stage's graph alone (the stage parts of FrameEstimate.timings include
+# the NumPy work around the call): what the multiply-add rates are computed over.
+GRAPH_STAGES = {"stage1": "graph_stage1", "stage2": "graph_stage2"}
 PIPELINES = ("onnxruntime-fp32", "onnxruntime-int8", "openvino-fp32", "openvino-bf16", "openvino-int8",
              "torch-fp32", "torch-bf16")
 REFERENCE = "onnxruntime-fp32"
@@ -287,14 +290,19 @@ def build_pipelines(names: Sequence[str], folder: Path, folder8: Path | None, th
 class GraphClock:
     """A pipeline's model set (ModelSet or TorchModels) whose graph calls add up their wall time.
 
-    ``seconds`` grows by the duration of every ``run`` (one call per stage, all its chunks); the
-    caller sets it to 0 before an ``estimate`` and reads the frame's graph time after it. Every
-    other attribute is the wrapped model set's, so the Estimator works unchanged.
+    ``seconds`` grows by the duration of every ``run`` (one call per stage, all its chunks), and
+    ``stage_seconds[stage]`` by that stage's; the caller calls ``reset`` before an ``estimate`` and
+    reads the frame's graph times after it. Every other attribute is the wrapped model set's, so
+    the Estimator works unchanged.
     """
 
     def __init__(self, models):
         self.models = models
+        self.reset()
+
+    def reset(self) -> None:
         self.seconds = 0.0
+        self.stage_seconds = dict.fromkeys(GRAPH_STAGES, 0.0)
 
     def __getattr__(self, name: str):
         # Called only for names the clock lacks; special names stay its own, so that copying or
@@ -308,7 +316,9 @@ class GraphClock:
         try:
             return self.models.run(stage, feeds, chunk)
         finally:
-            self.seconds += time.perf_counter() - start
+            elapsed = time.perf_counter() - start
+            self.seconds += elapsed
+            self.stage_seconds[stage] += elapsed
 
 
 def pin_malloc() -> dict[str, int]:
@@ -351,14 +361,15 @@ def time_frames(pipelines: Mapping[str, object], frames: Mapping[int, BenchFrame
     results = {}
     peak_ok = reset_peak_rss()
     for n, f in frames.items():
-        samples = {name: {p: [] for p in (*PARTS, GRAPHS, OUTSIDE, OUTSIDE_SHARE)} for name in pipelines}
+        samples = {name: {p: [] for p in (*PARTS, GRAPHS, OUTSIDE, OUTSIDE_SHARE, *GRAPH_STAGES.values())}
+                   for name in pipelines}
         peaks = {name: [] for name in pipelines}
         growth = {name: [] for name in pipelines}
         for r in range(WARMUP + repeats):
             for name, est in pipelines.items():
                 before = rss_mib()
                 reset_peak_rss()
-                est._models.seconds = 0.0
+                est._models.reset()
                 res = est.estimate(f.rgb, f.depth, f.K, f.label, f.categories)
                 if r < WARMUP:
                     continue
@@ -368,6 +379,8 @@ def time_frames(pipelines: Mapping[str, object], frames: Mapping[int, BenchFrame
                 samples[name][GRAPHS].append(graphs)
                 samples[name][OUTSIDE].append(total - graphs)
                 samples[name][OUTSIDE_SHARE].append((total - graphs) / total)
+                for stage, part in GRAPH_STAGES.items():
+                    samples[name][part].append(est._models.stage_seconds[stage])
                 peaks[name].append(peak_rss_mib())
                 growth[name].append(peaks[name][-1] - before)
         results[n] = {
@@ -696,8 +709,8 @@ def ratios(frames: Mapping) -> dict[str, dict]:
 
 
 def achieved(frames: Mapping, macs: Mapping[str, int], limit: Mapping[str, float], stage_precisions: Mapping) -> dict:
-    """Each pipeline's GMAC/s per stage over its median part time, as a fraction of the machine's
-    matrix-product limit at the precision that stage computes in."""
+    """Each pipeline's GMAC/s per stage over the median time inside that stage's graph, as a
+    fraction of the machine's matrix-product limit at the precision that stage computes in."""
     out: dict = {}
     for n, per in frames.items():
         out[n] = {}
@@ -706,7 +719,7 @@ def achieved(frames: Mapping, macs: Mapping[str, int], limit: Mapping[str, float
             for stage in ("stage1", "stage2"):
                 precision = stage_precisions[name][stage]
                 gmac = macs[stage] * n / 1e9
-                seconds = _med(res, stage)
+                seconds = _med(res, GRAPH_STAGES[stage])
                 rate = gmac / seconds
                 out[n][name][stage] = {"gmac": gmac, "seconds": seconds, "gmac_s": rate, "precision": precision,
                                        "fraction_of_limit": rate / limit[precision] if precision in limit else None}
@@ -747,7 +760,7 @@ def report(r: Mapping) -> str:
     for precision, rates in r["peak_gmac_s"].items():
         lines.append(f"  {precision}: " + ", ".join(f"{k} {v:.1f}" for k, v in rates.items())
                      + (f" -> limit {r['limit_gmac_s'][precision]:.1f}" if precision in r["limit_gmac_s"] else ""))
-    lines += ["", "stage rate against the limit of its precision (idle; part time includes its numpy work):", "",
+    lines += ["", "stage rate against the limit of its precision (idle; over the time inside the stage's graph):", "",
               "| instances | pipeline | stage 1 | stage 2 |", "|---|---|---|---|"]
     for n, per in r["achieved"].items():
         for name, st in per.items():
