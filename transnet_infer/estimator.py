@@ -53,8 +53,8 @@ class Estimator:
         onnxruntime execution providers, in order of preference. Default: CPU only.
     threads : int, optional
         Intra-op threads per onnxruntime session. Default: onnxruntime's (one per core). The
-        threads stop spinning when a graph ends, so none busy-waits between graphs and calls
-        (docs/PERFORMANCE.md).
+        threads never spin-wait for work, so the Estimator shares the CPU well with the robot's
+        other processes (docs/PERFORMANCE.md).
     num_points : int, optional
         Points sampled per instance. Default: the manifest's ``num_points``.
     seed : int

@@ -45,6 +45,15 @@ def test_default_is_onnxruntime_fp32_and_never_imports_openvino():
     assert out == ["onnxruntime", "fp32", "False", "['stage1',", "'stage2']"]
 
 
+def test_onnxruntime_pool_threads_never_spin():
+    # Spinning pools took 2.35x their idle frame time beside one busy process (docs/PERFORMANCE.md):
+    # every session of the default backend must wait for work asleep.
+    for graph in Estimator()._models._graphs.values():
+        opts = graph._session.get_session_options()
+        assert opts.get_session_config_entry("session.intra_op.allow_spinning") == "0"
+        assert opts.get_session_config_entry("session.force_spinning_stop") == "1"
+
+
 @pytest.mark.parametrize(
     ("kwargs", "argument"),
     [

@@ -41,11 +41,12 @@ class OnnxRuntimeGraph:
         if threads is not None:
             opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
-        # Pool threads spin while a graph runs and stop when it ends: each session has its own
-        # pool, and the threads of the stage that had just run kept spinning on the cores the next
-        # one needed (docs/PERFORMANCE.md). It also leaves the cores to the robot's other
-        # processes between frames.
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "1")
+        # Pool threads wait for work asleep, never spinning: beside one busy process a spinning
+        # pool took 2.35x its idle frame time, a sleeping one 1.75x, for 5 % more when the
+        # machine is idle (docs/PERFORMANCE.md). A robot's CPU is shared, so sleeping is the
+        # default. (Each session has its own pool; without force_spinning_stop the threads of
+        # the stage that had just run would spin on the cores the next one needs.)
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         opts.add_session_config_entry("session.force_spinning_stop", "1")
         try:
             self._session = ort.InferenceSession(data, sess_options=opts, providers=requested)
