@@ -28,7 +28,10 @@ from onnx import numpy_helper
 from torch import nn
 
 from export.nets import DepthNet, NormalNet, PointformerNet, Stage1Net
+from export.nets.point_inputs import NORMALIZED_DIM, masked_for_export
 from transnet_infer.errors import ModelError
+from transnet_infer.models import load_manifest
+from transnet_infer.pipeline.points import POINT_FEATURES
 
 
 def _graph(path: Path):
@@ -111,11 +114,6 @@ def nets_from_onnx(folder: str | Path) -> tuple[Stage1Net, nn.Module]:
     ``load_state_dict`` with the names and shapes that disagree, and a stage 2 of another
     embedding than the Pointformer (manifest ``provenance.stage2_embedding``) is refused.
     """
-    from export.nets.point_inputs import NORMALIZED_DIM
-    from export.train.stage2 import masked_for_export
-    from transnet_infer.models import load_manifest
-    from transnet_infer.pipeline.points import POINT_FEATURES
-
     folder = Path(folder)
     m = load_manifest(folder)
     embedding = m.provenance.get("stage2_embedding", "pointformer")

@@ -1,4 +1,6 @@
-"""Per-instance normalisation of the generalized point cloud, inside the stage-2 graph.
+"""What of the generalized point cloud reaches the stage-2 net, inside the exported graph: the
+feature sets (a variant zeroes the features it leaves out) and the per-instance normalisation,
+both applied by ``MaskedStage2``, the module that is exported around the net.
 
 The graph's inputs stay the runtime's (docs/SPEC.md §6: points (B, N, 10) in the manifest's
 feature order, xyz (B, N, 3) centred on the points' mean); a stage 2 trained with this module
@@ -15,8 +17,15 @@ direction).
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
+
+import numpy as np
 import torch
 from torch import nn
+
+from export.nets.stage2 import Stage2Net
+from transnet_infer.errors import InputError
+from transnet_infer.pipeline.points import POINT_FEATURES
 
 # Channels of the 10 input features (docs/SPEC.md §6: r g b depth nx ny nz rx ry rz).
 _RGB, _NORMALS, _RAYS = slice(0, 3), slice(4, 7), slice(7, 10)
@@ -55,3 +64,62 @@ class InstanceNormalizedInputs(nn.Module):
             points[..., _RGB], xyz[..., 2:3] / radius, points[..., _NORMALS], centred / spread,
             xyz / radius, mean_ray.expand(-1, n, -1), torch.log(radius).expand(-1, n, -1),
         ], dim=-1)
+
+
+# ---------------------------------------------------------------- feature sets and the exported module
+
+FEATURE_SETS: Mapping[str, tuple[str, ...]] = {
+    "full": POINT_FEATURES,
+    # The generalized point cloud without the estimated normals.
+    "no_normals": ("r", "g", "b", "depth", "rx", "ry", "rz"),
+    # Completed depth and rays only: the back-projected point cloud (depth * ray / ray_z), standing
+    # in for an opaque-object method fed with completed depth.
+    "depth_only": ("depth", "rx", "ry", "rz"),
+}
+
+
+def feature_mask(active: Sequence[str]) -> np.ndarray:
+    """(10,) float32: 1 for the active point features (``POINT_FEATURES`` order), else 0."""
+    unknown = sorted(set(active) - set(POINT_FEATURES))
+    if unknown or not active:
+        raise InputError("features", f"must be a non-empty subset of {POINT_FEATURES}, got {list(active)}")
+    return np.array([f in active for f in POINT_FEATURES], np.float32)
+
+
+# How the point features reach the transformer: as the graph receives them, or normalised per
+# instance in the graph (export.nets.point_inputs).
+INPUT_NORMS = ("none", "instance")
+
+
+class MaskedStage2(nn.Module):
+    """A stage-2 net whose inactive point features are zeroed, and with ``input_norm``
+    "instance" normalised per instance: (points, xyz, category) -> the six stage-2 outputs.
+    Exported as is, so the graph applies the same mask and normalisation."""
+
+    def __init__(self, net: Stage2Net, active: Sequence[str], input_norm: str = "none"):
+        super().__init__()
+        if input_norm not in INPUT_NORMS:
+            raise InputError("input_norm", f"must be one of {INPUT_NORMS}, got {input_norm!r}")
+        expected = NORMALIZED_DIM if input_norm == "instance" else len(POINT_FEATURES)
+        if net.config.get("point_dim", len(POINT_FEATURES)) != expected:
+            raise InputError("input_norm", f"{input_norm!r} feeds the net {expected} features per point, the net "
+                                           f"takes {net.config.get('point_dim', len(POINT_FEATURES))}")
+        self.net = net
+        self.active = tuple(f for f in POINT_FEATURES if f in active)
+        self.input_norm = input_norm
+        self.normalize = InstanceNormalizedInputs() if input_norm == "instance" else None
+        self.register_buffer("feature_mask", torch.from_numpy(feature_mask(active)))
+
+    def forward(self, points: torch.Tensor, xyz: torch.Tensor, category: torch.Tensor):
+        points = points * self.feature_mask
+        if self.normalize is not None:
+            points = self.normalize(points, xyz)
+        return self.net(points, xyz, category)
+
+
+def masked_for_export(net: Stage2Net, active: Sequence[str], input_norm: str = "none") -> nn.Module:
+    """The module to export: the net itself when every feature is active and the inputs are not
+    normalised, else ``MaskedStage2``."""
+    if tuple(active) == POINT_FEATURES and input_norm == "none":
+        return net
+    return MaskedStage2(net, active, input_norm).eval()

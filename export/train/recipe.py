@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from export.nets.point_inputs import masked_for_export
 from export.to_onnx import export_models, load_checkpoint
 from export.train import stage1 as s1
 from export.train import stage2 as s2
@@ -362,7 +363,7 @@ def step_export(run: Run, budget: Budget, stop: StopFlag) -> bool:
     norm = NormConstants()
     manifest = export_models(
         run.variant("models"), stage1,
-        s2.masked_for_export(stage2, train2["active_features"], train2.get("input_norm", "none")),
+        masked_for_export(stage2, train2["active_features"], train2.get("input_norm", "none")),
         patch_size=c.patch_size, num_points=c.num_points, mean_sizes=train2["mean_sizes"],
         # Data provenance is read afresh from the data root: checkpoints of older runs may lack it.
         provenance={"trained": True, "data_seed": _data_seed(run), "data": _data_description(run),

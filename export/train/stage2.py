@@ -33,8 +33,13 @@ import torch
 from torch import nn
 
 from export.losses import Stage2Prediction, Stage2Target, stage2_loss
-from export.nets import STAGE2_NETS, Stage2Net
-from export.nets.point_inputs import NORMALIZED_DIM, InstanceNormalizedInputs
+from export.nets import STAGE2_NETS
+from export.nets.point_inputs import (
+    FEATURE_SETS,
+    INPUT_NORMS,
+    NORMALIZED_DIM,
+    MaskedStage2,
+)
 from export.to_onnx import load_checkpoint, save_checkpoint
 from export.train.data import InstanceWindow, NormConstants, PatchDataset
 from export.train.loop import (
@@ -52,58 +57,11 @@ from export.train.stage1 import predict_stage1
 from transnet_infer.categories import BY_NAME, CATEGORIES
 from transnet_infer.errors import InputError
 from transnet_infer.pipeline.crop import CropBox
-from transnet_infer.pipeline.points import POINT_FEATURES, point_cloud, sample_indices, translation_prior
+from transnet_infer.pipeline.points import point_cloud, sample_indices, translation_prior
 
-FEATURE_SETS: Mapping[str, tuple[str, ...]] = {
-    "full": POINT_FEATURES,
-    # The generalized point cloud without the estimated normals.
-    "no_normals": ("r", "g", "b", "depth", "rx", "ry", "rz"),
-    # Completed depth and rays only: the back-projected point cloud (depth * ray / ray_z), standing
-    # in for an opaque-object method fed with completed depth.
-    "depth_only": ("depth", "rx", "ry", "rz"),
-}
 CHECKPOINT_FILE = "stage2.pt"
 _INPUT_FIELDS = ("rgb", "depth", "normals", "mask", "box", "K", "R", "t", "size", "category_id", "object_id",
                  "window", "valid")
-
-
-def feature_mask(active: Sequence[str]) -> np.ndarray:
-    """(10,) float32: 1 for the active point features (``POINT_FEATURES`` order), else 0."""
-    unknown = sorted(set(active) - set(POINT_FEATURES))
-    if unknown or not active:
-        raise InputError("features", f"must be a non-empty subset of {POINT_FEATURES}, got {list(active)}")
-    return np.array([f in active for f in POINT_FEATURES], np.float32)
-
-
-# How the point features reach the transformer: as the graph receives them, or normalised per
-# instance in the graph (export.nets.point_inputs).
-INPUT_NORMS = ("none", "instance")
-
-
-class MaskedStage2(nn.Module):
-    """A stage-2 net whose inactive point features are zeroed, and with ``input_norm``
-    "instance" normalised per instance: (points, xyz, category) -> the six stage-2 outputs.
-    Exported as is, so the graph applies the same mask and normalisation."""
-
-    def __init__(self, net: Stage2Net, active: Sequence[str], input_norm: str = "none"):
-        super().__init__()
-        if input_norm not in INPUT_NORMS:
-            raise InputError("input_norm", f"must be one of {INPUT_NORMS}, got {input_norm!r}")
-        expected = NORMALIZED_DIM if input_norm == "instance" else len(POINT_FEATURES)
-        if net.config.get("point_dim", len(POINT_FEATURES)) != expected:
-            raise InputError("input_norm", f"{input_norm!r} feeds the net {expected} features per point, the net "
-                                           f"takes {net.config.get('point_dim', len(POINT_FEATURES))}")
-        self.net = net
-        self.active = tuple(f for f in POINT_FEATURES if f in active)
-        self.input_norm = input_norm
-        self.normalize = InstanceNormalizedInputs() if input_norm == "instance" else None
-        self.register_buffer("feature_mask", torch.from_numpy(feature_mask(active)))
-
-    def forward(self, points: torch.Tensor, xyz: torch.Tensor, category: torch.Tensor):
-        points = points * self.feature_mask
-        if self.normalize is not None:
-            points = self.normalize(points, xyz)
-        return self.net(points, xyz, category)
 
 
 # ---------------------------------------------------------------- targets
@@ -421,12 +379,3 @@ def train_stage2(
         os.replace(tmp, path)
         atomic_write_json(out_dir / DONE_FILE, {"step": outcome.step, "settings": settings.to_dict()})
     return outcome
-
-
-def masked_for_export(net: Stage2Net, active: Sequence[str], input_norm: str = "none") -> nn.Module:
-    """The module to export: the net itself when every feature is active and the inputs are not
-    normalised, else ``MaskedStage2``."""
-    if tuple(active) == POINT_FEATURES and input_norm == "none":
-        return net
-    return MaskedStage2(net, active, input_norm).eval()
-

@@ -27,6 +27,7 @@ from export.nets import (  # noqa: E402
     stage2_from_config,
 )
 from export.nets.gcn import GraphConv, gather_points, graph_max_pool, knn, neighbour_directions  # noqa: E402
+from export.nets.point_inputs import MaskedStage2  # noqa: E402
 from export.to_onnx import export_models, load_checkpoint, save_checkpoint  # noqa: E402
 from export.train import stage2 as s2  # noqa: E402
 from transnet_infer.categories import CATEGORIES  # noqa: E402
@@ -318,7 +319,7 @@ def _stage1() -> Stage1Net:
 def exported(tmp_path_factory):
     """The narrow net, and the default one behind the depth-only mask (the GPV-Pose-style baseline)."""
     nets = {"narrow": (_narrow(seed=8), 48),
-            "baseline": (s2.MaskedStage2(GCN3DNet(), s2.FEATURE_SETS["depth_only"]).eval(), 512)}
+            "baseline": (MaskedStage2(GCN3DNet(), s2.FEATURE_SETS["depth_only"]).eval(), 512)}
     out = {}
     for name, (net, n) in nets.items():
         folder = tmp_path_factory.mktemp(name) / "models"

@@ -7,11 +7,10 @@ import pytest
 
 torch = pytest.importorskip("torch", reason="the torch nets need the [export] extra")
 
-from export.nets import STAGE1_OUTPUTS, STAGE2_OUTPUTS, DepthNet, NormalNet, PointformerNet, Stage1Net  # noqa: E402  # noqa: E402
+from export.nets import STAGE1_OUTPUTS, STAGE2_OUTPUTS, DepthNet, NormalNet, PointformerNet, Stage1Net  # noqa: E402
 from export.nets.from_onnx import _state, nets_from_onnx, stage1_from_onnx  # noqa: E402
-from export.nets.point_inputs import NORMALIZED_DIM  # noqa: E402
+from export.nets.point_inputs import FEATURE_SETS, NORMALIZED_DIM, MaskedStage2  # noqa: E402
 from export.to_onnx import export_models  # noqa: E402
-from export.train.stage2 import FEATURE_SETS, MaskedStage2  # noqa: E402
 from transnet_infer.categories import CATEGORIES  # noqa: E402
 from transnet_infer.models import ModelSet, default_model_dir  # noqa: E402
 

@@ -1,4 +1,4 @@
-"""Per-instance normalisation of the point cloud in the stage-2 graph (export/nets/point_inputs.py):
+"""Per-instance normalisation of the point cloud in the stage-2 graph (export/nets/py):
 a float64 reference, the invariances it is for, and ONNX parity of a net exported with it."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ torch = pytest.importorskip("torch", reason="needs the 'export' extra: pip insta
 ort = pytest.importorskip("onnxruntime")
 
 from export.nets import DepthNet, NormalNet, PointformerNet, Stage1Net  # noqa: E402
-from export.nets.point_inputs import NORMALIZED_DIM, InstanceNormalizedInputs  # noqa: E402
+from export.nets.point_inputs import NORMALIZED_DIM, InstanceNormalizedInputs, MaskedStage2, masked_for_export  # noqa: E402
 from export.to_onnx import export_models  # noqa: E402
 from export.train import stage2 as s2  # noqa: E402
 from transnet_infer.categories import CATEGORIES  # noqa: E402
@@ -85,7 +85,7 @@ def test_a_single_point_or_masked_rays_give_finite_features():
 
 def test_masked_stage2_checks_the_net_width():
     with pytest.raises(InputError, match="input_norm"):
-        s2.MaskedStage2(PointformerNet(dim=16, blocks=1, heads=2, global_dim=16, decoder_dim=16),
+        MaskedStage2(PointformerNet(dim=16, blocks=1, heads=2, global_dim=16, decoder_dim=16),
                         s2.FEATURE_SETS["full"], "instance")
     with pytest.raises(InputError, match="input_norm"):
         s2.Stage2Settings(input_norm="batch")
@@ -100,8 +100,8 @@ def test_exported_graph_normalises_like_torch(tmp_path, b, n):
     torch.manual_seed(0)
     net = PointformerNet(dim=16, blocks=1, heads=2, ffn_mult=2, global_dim=16, decoder_dim=16,
                          point_dim=NORMALIZED_DIM)
-    module = s2.masked_for_export(net, s2.FEATURE_SETS["full"], "instance")
-    assert isinstance(module, s2.MaskedStage2)
+    module = masked_for_export(net, s2.FEATURE_SETS["full"], "instance")
+    assert isinstance(module, MaskedStage2)
     stage1 = Stage1Net(DepthNet(4, levels=2, embed=4), NormalNet(4, levels=2)).eval()
     sizes = {c.name: [0.1, 0.1, 0.1] for c in CATEGORIES}
     manifest = export_models(tmp_path, stage1, module, patch_size=32, num_points=32, mean_sizes=sizes,

@@ -15,6 +15,7 @@ pytest.importorskip("mitsuba", reason="needs the 'synth' extra: pip install '.[s
 import torch  # noqa: E402
 
 from export.nets import DepthNet, NormalNet, PointformerNet, Stage1Net  # noqa: E402
+from export.nets.point_inputs import MaskedStage2, feature_mask, masked_for_export  # noqa: E402
 from export.quantize import main as quantize_main  # noqa: E402
 from export.synth.__main__ import main as synth_main  # noqa: E402
 from export.train import stage1 as s1  # noqa: E402
@@ -362,7 +363,7 @@ class _Subset:
 def test_feature_mask_zeroes_inactive_features_in_the_module():
     torch.manual_seed(0)
     net = PointformerNet(**TINY_STAGE2).eval()
-    model = s2.MaskedStage2(net, s2.FEATURE_SETS["no_normals"]).eval()
+    model = MaskedStage2(net, s2.FEATURE_SETS["no_normals"]).eval()
     pts, xyz, cat = torch.randn(2, 20, 10), torch.randn(2, 20, 3), torch.eye(6)[:2]
     changed = pts.clone()
     changed[:, :, 4:7] = torch.randn(2, 20, 3)  # the normals
@@ -372,10 +373,11 @@ def test_feature_mask_zeroes_inactive_features_in_the_module():
     pts_zero[:, :, 4:7] = 0
     for a, b in zip(model(pts, xyz, cat), net(pts_zero, xyz, cat), strict=True):
         torch.testing.assert_close(a, b)
-    assert s2.masked_for_export(net, s2.FEATURE_SETS["full"]) is net
-    np.testing.assert_array_equal(s2.feature_mask(s2.FEATURE_SETS["depth_only"]), [0, 0, 0, 1, 0, 0, 0, 1, 1, 1])
+    assert masked_for_export(net, s2.FEATURE_SETS["full"]) is net
+    np.testing.assert_array_equal(feature_mask(s2.FEATURE_SETS["depth_only"]),
+                                  [0, 0, 0, 1, 0, 0, 0, 1, 1, 1])
     with pytest.raises(InputError, match="features"):
-        s2.feature_mask(["depth", "colour"])
+        feature_mask(["depth", "colour"])
 
 
 # ---------------------------------------------------------------- the recipe
