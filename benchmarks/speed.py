@@ -290,9 +290,9 @@ def build_pipelines(names: Sequence[str], folder: Path, folder8: Path | None, th
 class GraphClock:
     """A pipeline's model set (ModelSet or TorchModels) whose graph calls add up their wall time.
 
-    ``seconds`` grows by the duration of every ``run`` (one call per stage, all its chunks), and
-    ``stage_seconds[stage]`` by that stage's; the caller calls ``reset`` before an ``estimate`` and
-    reads the frame's graph times after it. Every other attribute is the wrapped model set's, so
+    ``stage_seconds[stage]`` grows by the duration of every ``run`` of that stage (one call, all its
+    chunks), ``seconds`` is their sum; the caller calls ``reset`` before an ``estimate`` and reads
+    the frame's graph times after it. Every other attribute is the wrapped model set's, so
     the Estimator works unchanged.
     """
 
@@ -301,8 +301,11 @@ class GraphClock:
         self.reset()
 
     def reset(self) -> None:
-        self.seconds = 0.0
         self.stage_seconds = dict.fromkeys(GRAPH_STAGES, 0.0)
+
+    @property
+    def seconds(self) -> float:
+        return sum(self.stage_seconds.values())
 
     def __getattr__(self, name: str):
         # Called only for names the clock lacks; special names stay its own, so that copying or
@@ -316,9 +319,7 @@ class GraphClock:
         try:
             return self.models.run(stage, feeds, chunk)
         finally:
-            elapsed = time.perf_counter() - start
-            self.seconds += elapsed
-            self.stage_seconds[stage] += elapsed
+            self.stage_seconds[stage] += time.perf_counter() - start
 
 
 def pin_malloc() -> dict[str, int]:

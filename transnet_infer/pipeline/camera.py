@@ -78,22 +78,8 @@ def backproject(K, u, v, z) -> np.ndarray:
 
 
 def rays_and_points(K, u, v, z) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`pixel_rays` and :func:`backproject` of the same pixels, from one ``K^-1 [u, v, 1]``.
-
-    Parameters
-    ----------
-    K : array_like, shape (3, 3)
-        Intrinsics, checked (module docstring).
-    u, v, z : array_like
-        Pixel columns, rows and z-depths (metres), of broadcastable shapes (result shape ``S``).
-
-    Returns
-    -------
-    rays : numpy.ndarray, shape S + (3,), float64
-        Unit ray directions, as :func:`pixel_rays` returns them.
-    points : numpy.ndarray, shape S + (3,), float64
-        Camera-frame points, as :func:`backproject` returns them.
-    """
+    """``(pixel_rays(K, u, v), backproject(K, u, v, z))`` from one ``K^-1 [u, v, 1]``: the
+    arguments and both results as those functions take and return them (bit for bit)."""
     k = np.asarray(K, dtype=np.float64)
     u, v, z = _broadcast("u, v, z", u, v, z)
     d = _camera_directions(k, u, v)
