@@ -64,8 +64,9 @@ class Estimator:
         At most this many instances go through a graph in one call; bounds memory for frames
         with many instances. onnxruntime's CPU arena grows with it (docs/RELIABILITY.md).
     precision : {"fp32", "bf16", "int8"}
-        "bf16" (``backend="openvino"`` only) computes both graphs' float operators in bf16 on the
-        CPU's AMX or AVX-512 BF16 units. "int8" runs stage 1 through the folder's statically
+        "bf16" (``backend="openvino"`` only) computes both graphs' learned layers in bf16 on the
+        CPU's AMX or AVX-512 BF16 units (the arithmetic on the inputs ahead of them stays fp32).
+        "int8" runs stage 1 through the folder's statically
         quantised ``stage1_int8`` graph (export/quantize.py, docs/PERFORMANCE.md); ModelError if
         the folder has none. A combination that cannot run is an InputError naming ``precision``.
     backend : {"onnxruntime", "openvino"}

@@ -355,7 +355,7 @@ class ModelSet:
 
     ``backend`` runs them (``"onnxruntime"``, the default, or ``"openvino"``, the optional extra);
     ``precision`` picks what they compute in: ``"fp32"``; ``"bf16"`` (OpenVINO only: both graphs'
-    float operators in bf16 on AMX / AVX-512 BF16); ``"int8"`` (stage 1 from the folder's
+    learned layers in bf16 on AMX / AVX-512 BF16, the arithmetic on the inputs ahead of them in fp32); ``"int8"`` (stage 1 from the folder's
     optional ``stage1_int8`` QDQ graph, export/quantize.py; stage 2 in the backend's fastest float
     precision, see ``backends.plan``). Graphs are compiled once and are safe to call from several
     threads at once; this object holds no other mutable state.

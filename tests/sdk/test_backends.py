@@ -13,7 +13,7 @@ import sys
 
 import numpy as np
 import pytest
-from backends import BACKENDS, RUNTIMES, SKIP_OPENVINO
+from backends import BACKENDS, RUNTIMES, SKIP_BF16, SKIP_OPENVINO
 
 from transnet_infer import Estimator, InputError, ModelError, backends
 from transnet_infer.cli.info import gather
@@ -179,3 +179,88 @@ def test_openvino_compiles_each_shape_once_and_keeps_a_bounded_number(monkeypatc
     ref = Estimator(threads=1)
     for a, b in zip(ref.estimate(*frame(0, 2)).instances, first.instances, strict=True):
         assert np.abs(a.t - b.t).max() < 1e-5 and a.R[:, 2] @ b.R[:, 2] > 1 - 1e-6
+
+
+def _centring_graph(n: int):
+    """rays (1, n, 3) -> [(rays - their mean) / their RMS spread, the mean] -> a learned layer, as an
+    OpenVINO model: the structure of stage 2's ray normalisation in front of its first MatMul
+    (export/nets/point_inputs.py), whose output keeps the centred rays."""
+    import openvino as ov
+    import openvino.opset13 as ops
+
+    rays = ops.parameter([1, n, 3], np.float32, name="rays")
+    mean = ops.reduce_mean(rays, np.array([1]), keep_dims=True)
+    centred = ops.subtract(rays, mean)
+    spread = ops.sqrt(ops.reduce_mean(ops.reduce_sum(ops.multiply(centred, centred), np.array([2]), keep_dims=True),
+                                      np.array([1]), keep_dims=True))
+    features = ops.concat([ops.divide(centred, spread), ops.broadcast(mean, np.array([1, n, 3]))], 2)
+    weights = np.concatenate([np.eye(3), np.zeros((3, 3))]).astype(np.float32)
+    return ov.Model([ops.matmul(features, ops.constant(weights), False, False)], [rays], "centring")
+
+
+@SKIP_OPENVINO
+def test_input_side_is_what_no_learned_layer_feeds():
+    from transnet_infer.backends import openvino
+
+    model = _centring_graph(8)
+    kinds = {op.get_friendly_name(): op.get_type_name() for op in model.get_ordered_ops()}
+    side = openvino.input_side(model)
+    assert {kinds[name] for name in side} == {"ReduceMean", "Subtract", "Multiply", "ReduceSum", "Sqrt", "Divide",
+                                              "Broadcast", "Concat"}
+    assert "MatMul" not in {kinds[name] for name in side}
+    # Of the shipped graphs: stage 2's normalisation is its input side, and nothing after a MatMul is.
+    est = Estimator(threads=1, backend="openvino", precision="fp32")
+    stage2 = est._models._graphs["stage2"]._model
+    side = openvino.input_side(stage2)
+    ops_by_name = {op.get_friendly_name(): op for op in stage2.get_ordered_ops()}
+    assert {ops_by_name[name].get_type_name() for name in side} >= {"Subtract", "ReduceMean", "Divide", "Log"}
+    assert not {ops_by_name[name].get_type_name() for name in side} & {"MatMul", "Softmax", "MVN"}
+
+
+@SKIP_OPENVINO
+@SKIP_BF16
+def test_bf16_keeps_the_arithmetic_on_the_inputs_in_fp32():
+    """Unit rays spread by half a hundredth: bf16 (8-bit mantissa, steps of 2**-8 near 1) rounds
+    their centring to noise of the size of the spread; with the input side in fp32 only the
+    learned layer rounds, to bf16's relative 2**-8, against a float64 reference."""
+    from transnet_infer.backends import openvino
+
+    rng = np.random.default_rng(0)
+    n = 256
+    d = np.concatenate([rng.normal(0.1, 0.005, (n, 2)), np.ones((n, 1))], axis=1)
+    rays = (d / np.linalg.norm(d, axis=1, keepdims=True))[None].astype(np.float32)
+    c = rays.astype(np.float64) - rays.mean(axis=1, keepdims=True, dtype=np.float64)
+    want = c / np.sqrt((c * c).sum(axis=2, keepdims=True).mean(axis=1, keepdims=True))
+
+    def error(model) -> float:
+        compiled = openvino.core().compile_model(model, "CPU", {"INFERENCE_PRECISION_HINT": "bf16"})
+        got = compiled({"rays": rays})[compiled.outputs[0]]
+        return float(np.abs(got - want).max() / np.abs(want).max())
+
+    model = _centring_graph(n)
+    assert error(model) > 0.05  # the failure this guards against, as plain bf16 has it
+    kept = openvino.keep_fp32(model, openvino.input_side(model))
+    assert error(kept) < 2 * 2.0**-8
+    precisions = {op.get_rt_info()["originalLayersNames"].astype(str): op.get_rt_info()["runtimePrecision"].astype(str)
+                  for op in openvino.core().compile_model(kept, "CPU", {"INFERENCE_PRECISION_HINT": "bf16"})
+                  .get_runtime_model().get_ordered_ops()}
+    assert any(p == "bf16" for p in precisions.values())  # the learned layer still runs in bf16
+
+
+@SKIP_OPENVINO
+@SKIP_BF16
+def test_the_bf16_estimator_runs_stage_2s_normalisation_in_fp32():
+    from transnet_infer.backends import openvino
+
+    est = Estimator(threads=1, backend="openvino", precision="bf16")
+    graph = est._models._graphs["stage2"]
+    side = openvino.input_side(graph._model)
+    compiled = graph._compiled_for({"points": (2, 64, 10), "xyz": (2, 64, 3), "category": (2, 6)}).compiled
+    pure = {}
+    for op in compiled.get_runtime_model().get_ordered_ops():
+        names = set(op.get_rt_info()["originalLayersNames"].astype(str).split(","))
+        if names and names <= side:
+            pure[op.get_rt_info()["layerType"].astype(str)] = op.get_rt_info()["runtimePrecision"].astype(str)
+    # The centring (a fused subgraph) and the reductions of the spreads run in fp32.
+    assert pure.get("Subgraph") == "f32" and pure.get("Reduce") == "f32"
+    assert est.stages["stage2"]["precision"] == "bf16"

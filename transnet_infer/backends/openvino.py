@@ -6,6 +6,9 @@ so the default runtime never loads it.
 
 from __future__ import annotations
 
+import html
+import re
+import tempfile
 import threading
 from collections import OrderedDict
 from collections.abc import Iterator, Mapping
@@ -28,6 +31,13 @@ DEVICE = "CPU"
 MAX_SHAPES = 16
 _HINTS = {"fp32": "f32", "bf16": "bf16"}
 _NAMES = {"f32": "fp32", "bf16": "bf16", "f16": "fp16"}
+# The learned layers: what a bf16 graph is for. Everything upstream of every one of them works on
+# the raw inputs (docs/PERFORMANCE.md, "bf16 and the graph inputs").
+_LEARNED = frozenset({"MatMul", "Convolution", "GroupConvolution", "ConvolutionBackpropData"})
+_NOT_COMPUTED = frozenset({"Parameter", "Constant", "Result"})
+# IR layers (they do not nest) and the attribute that pins one to fp32.
+_LAYER = re.compile(r'(?P<head><layer\b[^>]*\bname="(?P<name>[^"]*)"[^>]*(?<!/)>).*?</layer>', re.DOTALL)
+_PRECISE = '<attribute name="precise" version="0" />'
 _core: ov.Core | None = None
 _core_lock = threading.Lock()
 
@@ -56,6 +66,61 @@ def _tensors(ports) -> tuple[TensorInfo, ...]:
                    np.dtype(p.get_element_type().to_dtype()).name)
         for p in ports
     )
+
+
+def input_side(model: ov.Model) -> set[str]:
+    """Friendly names of the operators that compute on the graph inputs before any learned layer.
+
+    These are the operators that no MatMul or convolution feeds, directly or through others:
+    for stage 2 the per-instance normalisation of the point features (centring the unit rays,
+    whose spread is a few hundredths, loses most of its digits in bf16's 8-bit mantissa), for
+    stage 1 the plumbing ahead of the first convolution.
+    """
+    downstream: set[str] = set()
+    found: set[str] = set()
+    for op in model.get_ordered_ops():
+        kind, name = op.get_type_name(), op.get_friendly_name()
+        if kind in _NOT_COMPUTED:
+            continue
+        if kind in _LEARNED or any(i.get_source_output().get_node().get_friendly_name() in downstream
+                                   for i in op.inputs()):
+            downstream.add(name)
+        else:
+            found.add(name)
+    return found
+
+
+def keep_fp32(model: ov.Model, names: set[str]) -> ov.Model:
+    """A copy of ``model`` whose operators ``names`` compute in fp32 whatever the inference precision.
+
+    OpenVINO's mark for this (the ``precise`` runtime attribute) cannot be set from Python, but
+    its IR reader makes it: the model goes through IR once (a private temporary folder, read
+    back whole into memory), with the attribute added to those layers.
+    """
+    if not names:
+        return model
+    with tempfile.TemporaryDirectory(prefix="transnet-openvino-") as tmp:
+        xml_path, bin_path = Path(tmp, "graph.xml"), Path(tmp, "graph.bin")
+        ov.save_model(model, str(xml_path), compress_to_fp16=False)
+        xml = xml_path.read_text(encoding="utf-8")
+        weights = bin_path.read_bytes() if bin_path.exists() else b""
+    marked: set[str] = set()
+
+    def mark(layer: re.Match) -> str:
+        text = layer.group(0)
+        name = html.unescape(layer.group("name"))
+        if name not in names:
+            return text
+        marked.add(name)
+        if "<rt_info>" in text:
+            return text.replace("<rt_info>", "<rt_info>" + _PRECISE, 1)
+        head = layer.group("head")
+        return head + f"<rt_info>{_PRECISE}</rt_info>" + text[len(head):]
+
+    xml = _LAYER.sub(mark, xml)
+    if marked != names:
+        raise RuntimeError(f"layers not found in the IR: {sorted(names - marked)[:5]}")
+    return core().read_model(model=xml.encode("utf-8"), weights=ov.Tensor(np.frombuffer(weights, np.uint8)))
 
 
 class _Compiled:
@@ -101,6 +166,11 @@ class OpenVINOGraph:
             model = c.read_model(model=data)
         except Exception as e:  # OpenVINO raises RuntimeError subclasses of its own for bad graphs
             raise ModelError(path, f"OpenVINO cannot load the graph: {e}") from e
+        if compute == "bf16":
+            try:
+                model = keep_fp32(model, input_side(model))
+            except Exception as e:  # as above
+                raise ModelError(path, f"OpenVINO cannot mark the graph's input side fp32: {e}") from e
         self.inputs = _tensors(model.inputs)
         self.outputs = _tensors(model.outputs)
         # ONNX metadata_props land in the model's runtime info under "framework".
