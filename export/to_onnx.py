@@ -47,7 +47,13 @@ from export.nets import (
 from export.nets.stage2 import NUM_POINT_FEATURES
 from transnet_infer.categories import CATEGORIES
 from transnet_infer.errors import InputError, ModelError, TransNetError
-from transnet_infer.models import FORMAT_VERSION, METADATA_MANIFEST_KEY, METADATA_STAGE_KEY, sha256_file
+from transnet_infer.models import (
+    FORMAT_VERSION,
+    METADATA_MANIFEST_KEY,
+    METADATA_STAGE_KEY,
+    X_AXIS_SOURCES,
+    sha256_file,
+)
 from transnet_infer.pipeline.points import POINT_FEATURES
 
 OPSET = 18
@@ -55,6 +61,10 @@ EXAMPLE_BATCH = 2  # torch.export specialises sizes 0 and 1; an example of 2 kee
 DEFAULT_RGB_MEAN = (0.485, 0.456, 0.406)
 DEFAULT_RGB_STD = (0.229, 0.224, 0.225)
 DEFAULT_DEPTH_NORM: Mapping[str, float] = {"range_min": 0.1, "range_max": 3.0, "margin": 0.1, "min_span": 0.2}
+# The container's x is the longer side of a box (docs/SPEC.md §1.4): its points' footprint gives it
+# on shapes the network never saw, where the x decoder does not (docs/RESULTS.md, "The container's x
+# axis from its footprint"). Every other category takes the network's x.
+DEFAULT_X_AXES: Mapping[str, str] = {"container": "footprint"}
 PROVENANCE_REQUIRED = ("trained", "data_seed", "data", "command")
 CHECKPOINT_FORMATS = {stage: f"transnet_infer.checkpoint.{stage}" for stage in ("stage1", "stage2")}
 _BUILDERS = {"stage1": Stage1Net.from_config, "stage2": stage2_from_config}
@@ -104,19 +114,25 @@ def _finite_floats(name: str, values: object, length: int, positive: bool = Fals
     return out
 
 
-def _category_table(mean_sizes: Mapping[str, Sequence[float]]) -> list[dict]:
+def _category_table(mean_sizes: Mapping[str, Sequence[float]], x_axes: Mapping[str, str]) -> list[dict]:
     known = {c.name for c in CATEGORIES}
-    unknown = sorted(set(mean_sizes) - known)
-    if unknown:
-        raise InputError("mean_sizes", f"unknown categories {unknown}; known {sorted(known)}")
+    for argument, table in (("mean_sizes", mean_sizes), ("x_axes", x_axes)):
+        unknown = sorted(set(table) - known)
+        if unknown:
+            raise InputError(argument, f"unknown categories {unknown}; known {sorted(known)}")
     missing = [c.name for c in CATEGORIES if c.name not in mean_sizes]
     if missing:
         raise InputError("mean_sizes", f"no mean size for categories {missing}")
-    return [
-        {"id": c.id, "name": c.name, "symmetry": c.symmetry,
-         "mean_size": _finite_floats(f"mean_sizes[{c.name!r}]", mean_sizes[c.name], 3, positive=True)}
-        for c in CATEGORIES
-    ]
+    rows = []
+    for c in CATEGORIES:
+        x_axis = x_axes.get(c.name, "network")
+        if x_axis not in X_AXIS_SOURCES or (x_axis == "footprint" and c.symmetry == "axial"):
+            raise InputError(f"x_axes[{c.name!r}]", f"must be one of {X_AXIS_SOURCES} ('footprint' only for a "
+                                                    f"category with an x axis), got {x_axis!r}")
+        rows.append({"id": c.id, "name": c.name, "symmetry": c.symmetry,
+                     "mean_size": _finite_floats(f"mean_sizes[{c.name!r}]", mean_sizes[c.name], 3, positive=True),
+                     "x_axis": x_axis})
+    return rows
 
 
 def _check_depth_norm(depth_norm: Mapping[str, float]) -> dict[str, float]:
@@ -202,6 +218,7 @@ def export_models(
     rgb_std: Sequence[float] = DEFAULT_RGB_STD,
     depth_norm: Mapping[str, float] = DEFAULT_DEPTH_NORM,
     run_dir: str | os.PathLike | None = None,
+    x_axes: Mapping[str, str] = DEFAULT_X_AXES,
 ) -> Path:
     """Export both stages and write ``stage1.onnx``, ``stage2.onnx`` and ``manifest.json``.
 
@@ -226,6 +243,9 @@ def export_models(
     run_dir : path, optional
         The run folder that absolute paths in ``provenance`` are made relative to (default: the
         working directory); no absolute path reaches the manifest or the graphs' metadata.
+    x_axes : mapping, optional
+        Category name -> where the runtime takes its x axis from (``X_AXIS_SOURCES``); categories
+        not named take the network's. Default ``DEFAULT_X_AXES``.
 
     Returns
     -------
@@ -257,7 +277,7 @@ def export_models(
         "rgb_std": _finite_floats("rgb_std", rgb_std, 3, positive=True),
         "depth_norm": _check_depth_norm(depth_norm),
         "point_features": list(POINT_FEATURES),
-        "categories": _category_table(mean_sizes),
+        "categories": _category_table(mean_sizes, x_axes),
         "provenance": {
             **portable_provenance(dict(provenance), Path.cwd() if run_dir is None else Path(run_dir)),
             "torch_version": torch.__version__.split("+")[0],
@@ -373,7 +393,14 @@ def _parse_args(argv: Sequence[str]) -> argparse.Namespace:
     sizes.add_argument("--from-models", type=Path, metavar="DIR",
                        help="export DIR's own weights again (read from its graphs), keeping its manifest's "
                             "constants and provenance")
+    parser.add_argument("--x-axes", type=json.loads, default=None, metavar="JSON",
+                        help='where each category\'s x axis comes from, e.g. \'{"container": "network"}\' '
+                             f"(default {json.dumps(DEFAULT_X_AXES)}; unnamed categories: network)")
     args = parser.parse_args(argv)
+    if args.x_axes is None:
+        args.x_axes = dict(DEFAULT_X_AXES)
+    elif not isinstance(args.x_axes, dict):
+        parser.error("--x-axes must be a JSON object category -> network | footprint")
     if args.dataset is None and args.mean_sizes is None and args.from_models is None:
         parser.error("one of --dataset, --mean-sizes, --from-models is required")
     if (args.checkpoint_stage1 is None) != (args.checkpoint_stage2 is None):
@@ -399,7 +426,7 @@ def reexport(args: argparse.Namespace, command: str) -> Path:
         args.out, stage1, stage2, patch_size=m.patch_size, num_points=m.num_points,
         mean_sizes={c.name: list(c.mean_size) for c in m.categories}, provenance=provenance,
         crop_scale=m.crop_scale, min_crop_px=m.min_crop_px, rgb_mean=m.rgb_mean, rgb_std=m.rgb_std,
-        depth_norm=m.raw["depth_norm"], run_dir=args.run_dir,
+        depth_norm=m.raw["depth_norm"], run_dir=args.run_dir, x_axes=args.x_axes,
     )
 
 
@@ -449,7 +476,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             }
         manifest = export_models(
             args.out, stage1, stage2, patch_size=args.patch_size, num_points=args.num_points,
-            mean_sizes=mean_sizes, provenance=provenance, run_dir=args.run_dir,
+            mean_sizes=mean_sizes, provenance=provenance, run_dir=args.run_dir, x_axes=args.x_axes,
         )
     except TransNetError as exc:
         print(f"error: {exc}", file=sys.stderr)

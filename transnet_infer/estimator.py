@@ -339,6 +339,9 @@ class Estimator:
             np.where(finite & ~axial, z_conf, 1.0),
             np.where(axial | ~finite, 0.0, x_conf),
         )
+        for i, r in enumerate(keep):
+            if finite[i] and r.category.x_axis == "footprint":
+                R[i] = _x_from_footprint(R[i], xyz[i])
         estimates = []
         for i, r in enumerate(keep):
             if not finite[i]:
@@ -384,6 +387,18 @@ def _cropper(m: Manifest, rgb: np.ndarray, depth_m: np.ndarray, given_depth: np.
         )
 
     return cropped
+
+
+def _x_from_footprint(R: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+    """R with its x axis replaced by the points' footprint direction about R's z (z kept exactly).
+
+    The footprint's sign is free; the one nearer the network's x is taken, so that the answer moves
+    continuously with it. A footprint without a direction keeps R.
+    """
+    x = rotation.footprint_axis(xyz, R[:, 2])
+    if x is None:
+        return R
+    return rotation.rotation_from_axes(R[:, 2], x if x @ R[:, 0] >= 0 else -x, 1.0, 0.0)
 
 
 def _samplable(masks: np.ndarray, depth_c: np.ndarray, normals: np.ndarray, unit_normals: bool) -> np.ndarray:

@@ -37,16 +37,21 @@ STAGES = ("stage1", "stage2")
 # Optional graph entries: a replacement for one stage, picked by ModelSet(precision=...).
 INT8_ENTRY = "stage1_int8"
 GRAPH_ENTRIES = (*STAGES, INT8_ENTRY)
+# Where a category's x axis comes from: stage 2's x decoder, or the principal direction of the
+# instance's points about the estimated z (``pipeline.rotation.footprint_axis``; docs/SPEC.md §6).
+X_AXIS_SOURCES = ("network", "footprint")
 
 
 @dataclass(frozen=True)
 class Category:
-    """A category as the models know it: its row of docs/SPEC.md §2.1 and the size prior of its meshes."""
+    """A category as the models know it: its row of docs/SPEC.md §2.1, the size prior of its meshes,
+    and where its x axis comes from (``X_AXIS_SOURCES``; docs/SPEC.md §6)."""
 
     id: int
     name: str
     symmetry: str
     mean_size: tuple[float, float, float]
+    x_axis: str = "network"
 
 
 @dataclass(frozen=True)
@@ -225,7 +230,10 @@ def _parse_category(c: Any, source: object, i: int) -> Category:
         raise ModelError(
             source, f"categories[{i}] = ({cid}, {name!r}, {symmetry!r}) disagrees with the SPEC category table"
         )
-    return Category(cid, name, symmetry, get.vector("mean_size", 3, positive=True))
+    x_axis = c.get("x_axis", "network")
+    if x_axis not in X_AXIS_SOURCES or (x_axis == "footprint" and symmetry == "axial"):
+        raise get._bad("x_axis", f"one of {X_AXIS_SOURCES} ('footprint' only for a category with an x axis)")
+    return Category(cid, name, symmetry, get.vector("mean_size", 3, positive=True), x_axis)
 
 
 def _parse_graph(g: Mapping[str, Any], source: object, stage: str) -> GraphSpec:
@@ -355,10 +363,11 @@ class ModelSet:
 
     ``backend`` runs them (``"onnxruntime"``, the default, or ``"openvino"``, the optional extra);
     ``precision`` picks what they compute in: ``"fp32"``; ``"bf16"`` (OpenVINO only: both graphs'
-    learned layers in bf16 on AMX / AVX-512 BF16, the arithmetic on the inputs ahead of them in fp32); ``"int8"`` (stage 1 from the folder's
-    optional ``stage1_int8`` QDQ graph, export/quantize.py; stage 2 in the backend's fastest float
-    precision, see ``backends.plan``). Graphs are compiled once and are safe to call from several
-    threads at once; this object holds no other mutable state.
+    learned layers in bf16 on AMX / AVX-512 BF16, the arithmetic on the inputs ahead of them in
+    fp32); ``"int8"`` (stage 1 from the folder's optional ``stage1_int8`` QDQ graph,
+    export/quantize.py; stage 2 in the backend's fastest float precision, see ``backends.plan``).
+    Graphs are compiled once and are safe to call from several threads at once; this object holds
+    no other mutable state.
     """
 
     def __init__(

@@ -661,3 +661,47 @@ def test_sixty_instances_in_an_8k_frame_in_bounded_memory():
     m = measure(4320, 7680, 60, chunk=4)
     assert m["estimated"] == 60 and m["finite"]
     assert m["rss_peak_mb"] - m["rss_inputs_mb"] < 900, m
+
+
+def test_a_footprint_category_takes_x_from_its_points_and_keeps_the_networks_z(frame, monkeypatch):
+    """The shipped manifest takes the container's x from its points (docs/SPEC.md §6): R's z is what
+    the network's axes give, R's x the footprint of exactly the points stage 2 saw; with the
+    network as the source, R is the network's."""
+    import dataclasses
+
+    from transnet_infer.models import Manifest
+    from transnet_infer.pipeline.rotation import footprint_axis, rotation_from_axes
+
+    rgb, depth, _ = frame
+    label = np.zeros((H, W), np.int32)
+    label[40:52, 30:110] = 5  # an elongated silhouette
+    est = Estimator()
+    assert est.manifest.category("container").x_axis == "footprint"
+    calls = []
+    run = est._models.run
+
+    def record(stage, feeds, chunk):
+        out = run(stage, feeds, chunk)
+        calls.append((stage, {k: np.array(v) for k, v in feeds.items()}, {k: np.array(v) for k, v in out.items()}))
+        return out
+
+    monkeypatch.setattr(est._models, "run", record)
+    got = est.estimate(rgb, depth, K, label, {5: "container"}).instances[0]
+    _, feeds, out = calls[-1]
+    network = rotation_from_axes(out["z_axis"][0], out["x_axis"][0], float(out["z_conf"][0, 0]),
+                                 float(out["x_conf"][0, 0]))
+    np.testing.assert_allclose(got.R[:, 2], network[:, 2], atol=1e-12)
+    x = footprint_axis(feeds["xyz"][0], network[:, 2])
+    np.testing.assert_allclose(got.R[:, 0], x if x @ network[:, 0] >= 0 else -x, atol=1e-12)
+    _check_instance(got)
+
+    real = Manifest.category
+    monkeypatch.setattr(Manifest, "category", lambda self, key: dataclasses.replace(real(self, key), x_axis="network"))
+    again = est.estimate(rgb, depth, K, label, {5: "container"}).instances[0]
+    np.testing.assert_allclose(again.R, network, atol=1e-12)
+    # Another category of the same frame is the network's alone.
+    monkeypatch.setattr(Manifest, "category", real)
+    mug = est.estimate(rgb, depth, K, label, {5: "tableware"}).instances[0]
+    _, _, out = calls[-1]
+    np.testing.assert_allclose(mug.R, rotation_from_axes(out["z_axis"][0], out["x_axis"][0], float(out["z_conf"][0, 0]),
+                                                         float(out["x_conf"][0, 0])), atol=1e-12)

@@ -66,12 +66,23 @@ def test_missing_field_is_named(model_copy, field):
         (lambda d: d["categories"][0].update(symmetry="none"), "SPEC category table"),
         (lambda d: d["categories"][2].update(mean_size=[0.1, -0.1, 0.1]), r"categories\[2\].mean_size"),
         (lambda d: d["stage1"].update(sha256="abc"), "stage1.sha256"),
+        (lambda d: d["categories"][2].update(x_axis="pca"), r"categories\[2\].x_axis"),
+        (lambda d: d["categories"][0].update(x_axis="footprint"), r"categories\[0\].x_axis.*only for a category"),
     ],
 )
 def test_wrong_field_is_named(model_copy, edit, message):
     edit_manifest(model_copy, edit)
     with pytest.raises(ModelError, match=message):
         load_manifest(model_copy)
+
+
+def test_x_axis_source_is_read_and_defaults_to_the_network(model_copy):
+    by_name = {c.name: c.x_axis for c in load_manifest(model_copy).categories}
+    assert by_name == {"bottle": "network", "bowl": "network", "container": "footprint", "tableware": "network",
+                       "water_cup": "network", "wine_cup": "network"}
+    # A folder written before the field existed: every x from the network.
+    edit_manifest(model_copy, lambda d: [c.pop("x_axis") for c in d["categories"]])
+    assert {c.x_axis for c in load_manifest(model_copy).categories} == {"network"}
 
 
 def test_bad_json_is_refused(model_copy):

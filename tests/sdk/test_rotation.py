@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from transnet_infer.errors import InputError
 from transnet_infer.geometry import rot_z, rotation_problem
-from transnet_infer.pipeline.rotation import rotation_from_axes
+from transnet_infer.pipeline.rotation import footprint_axis, rotation_from_axes
 
 finite = st.floats(-10.0, 10.0, allow_nan=False)
 vectors = st.tuples(finite, finite, finite).map(np.array).filter(lambda v: np.linalg.norm(v) > 1e-3)
@@ -234,3 +234,70 @@ def test_degenerate_rows_of_a_batch_do_not_change_the_others():
         np.testing.assert_array_equal(R[i], rotation_from_axes(z[i], x[i], c_z[i], c_x[i]))
     regular = [0, 2, 5]
     np.testing.assert_array_equal(R[regular], rotation_from_axes(z[regular], x[regular], c_z[regular], c_x[regular]))
+
+
+# ---------------------------------------------------------------- footprint_axis
+
+
+def _box_surface(rng, a: float, b: float, h: float, n: int) -> np.ndarray:
+    """n points on the top and the four sides of an a x b x h box (object frame, z up), by area."""
+    faces = [((a, b), lambda u, v: np.c_[u * a, v * b, np.full_like(u, h / 2)]),
+             ((a, h), lambda u, v: np.c_[u * a, np.full_like(u, b / 2), v * h]),
+             ((a, h), lambda u, v: np.c_[u * a, np.full_like(u, -b / 2), v * h]),
+             ((b, h), lambda u, v: np.c_[np.full_like(u, a / 2), u * b, v * h]),
+             ((b, h), lambda u, v: np.c_[np.full_like(u, -a / 2), u * b, v * h])]
+    areas = np.array([w * d for (w, d), _ in faces])
+    counts = rng.multinomial(n, areas / areas.sum())
+    return np.concatenate([f(rng.uniform(-0.5, 0.5, k), rng.uniform(-0.5, 0.5, k))
+                           for (_, f), k in zip(faces, counts, strict=True)])
+
+
+def _brute_force_direction(points: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """The in-plane direction of largest variance, by trying every tenth of a degree."""
+    zh = z / np.linalg.norm(z)
+    a = np.cross(zh, [1.0, 0.0, 0.0] if abs(zh[0]) < 0.9 else [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(zh, a)
+    angles = np.radians(np.arange(0.0, 180.0, 0.1))
+    dirs = np.cos(angles)[:, None] * a + np.sin(angles)[:, None] * b
+    centred = points - points.mean(axis=0)
+    return dirs[np.argmax(((centred @ dirs.T) ** 2).sum(axis=0))]
+
+
+@settings(deadline=None, derandomize=True, max_examples=60)
+@given(quaternions, st.floats(1.4, 2.5), st.floats(0.03, 0.12), st.floats(0.3, 1.5), st.integers(0, 2**31 - 1))
+def test_footprint_axis_is_the_longer_side_of_a_posed_box(q, ratio, b, h_ratio, seed):
+    rng = np.random.default_rng(seed)
+    R = quaternion_matrix(q)
+    t = rng.uniform(-0.5, 0.5, 3) + [0.0, 0.0, 1.0]
+    pts = _box_surface(rng, ratio * b, b, h_ratio * b, 4000) @ R.T + t
+    x = footprint_axis(pts, R[:, 2] * 3.0)
+    assert abs(x @ R[:, 2]) < 1e-9 and abs(np.linalg.norm(x) - 1) < 1e-12
+    assert abs(x @ R[:, 0]) > np.cos(np.radians(4.0))
+
+
+@settings(deadline=None, derandomize=True, max_examples=60)
+@given(quaternions, st.integers(3, 300), st.integers(0, 2**31 - 1))
+def test_footprint_axis_maximises_the_spread_as_a_brute_force_search_does(q, n, seed):
+    rng = np.random.default_rng(seed)
+    z = quaternion_matrix(q)[:, 2]
+    pts = rng.normal(size=(n, 3)) * rng.uniform(0.01, 0.2, 3)
+    x = footprint_axis(pts, z)
+    assume(x is not None)
+    want = _brute_force_direction(pts, z)
+    centred = pts - pts.mean(axis=0)
+    # Same spread as the best of the searched directions (0.1-degree grid), to its resolution.
+    spread = lambda d: float(((centred @ d) ** 2).sum())  # noqa: E731
+    assert spread(x) >= spread(want) * (1 - 1e-5)
+
+
+def test_footprint_axis_ignores_the_spread_along_z_and_has_no_answer_without_a_direction():
+    rng = np.random.default_rng(0)
+    u, v = np.meshgrid(np.linspace(-0.02, 0.02, 5), np.linspace(-0.05, 0.05, 11))
+    pts = np.c_[u.ravel(), v.ravel(), rng.uniform(-1.0, 1.0, u.size)]  # a grid: no covariance of x and y
+    x = footprint_axis(pts, [0.0, 0.0, 1.0])
+    assert abs(abs(x[1]) - 1.0) < 1e-9  # the long side (y here), not the far longer z
+    assert footprint_axis(pts[:1], [0.0, 0.0, 1.0]) is None
+    assert footprint_axis(np.c_[np.zeros(10), np.zeros(10), np.arange(10.0)], [0.0, 0.0, 1.0]) is None
+    square = np.array([[1.0, 1.0, 0.0], [-1.0, 1.0, 0.0], [1.0, -1.0, 0.0], [-1.0, -1.0, 0.0]])
+    assert footprint_axis(square, [0.0, 0.0, 1.0]) is None  # the same spread in every direction

@@ -111,6 +111,9 @@ def test_manifest_hashes_shapes_and_metadata(exported):
         (c.id, c.name, c.symmetry) for c in CATEGORIES
     ]
     assert manifest["categories"][2]["mean_size"] == MEAN_SIZES["container"]
+    # The default sources of the x axis: the container's footprint, the network for the rest.
+    assert {c["name"]: c["x_axis"] for c in manifest["categories"]} == {
+        c.name: "footprint" if c.name == "container" else "network" for c in CATEGORIES}
     assert manifest["provenance"]["torch_version"] == torch.__version__.split("+")[0]
     facts = {k: v for k, v in manifest.items() if k not in ("stage1", "stage2")}
     for stage, names in NAMES.items():
@@ -154,6 +157,9 @@ def test_failed_export_leaves_the_folder_as_it_was(exported, tmp_path):
     ({"patch_size": 30}, "patch_size"),
     ({"provenance": {"trained": False}}, "provenance"),
     ({"depth_norm": {"range_min": 1.0, "range_max": 0.5, "margin": 0.1, "min_span": 0.2}}, "range_min"),
+    ({"x_axes": {"bottle": "footprint"}}, r"x_axes\['bottle'\].*only for a category with an x axis"),
+    ({"x_axes": {"container": "pca"}}, r"x_axes\['container'\]"),
+    ({"x_axes": {"beaker": "network"}}, "x_axes.*unknown categories"),
 ])
 def test_bad_arguments_are_refused_before_writing(tmp_path, change, match):
     stage1, stage2 = _narrow_nets()

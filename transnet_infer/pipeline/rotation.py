@@ -135,3 +135,44 @@ def rotation_from_axes(z, x, c_z, c_x) -> np.ndarray:
     y_out = y_out / np.linalg.norm(y_out, axis=-1, keepdims=True)
     x_out = np.cross(y_out, z_out)
     return np.stack([x_out, y_out, z_out], axis=-1)
+
+
+def footprint_axis(points, z) -> np.ndarray | None:
+    """The direction of largest spread of a point set seen along an axis: a box's longer side.
+
+    The points are projected onto the plane perpendicular to ``z``; the result is the principal
+    direction of their 2 x 2 covariance in that plane. For a box standing on its base (z up) this
+    is the longer horizontal side, the x axis of docs/SPEC.md §1.4, whatever the box's shape in
+    the network's training set; its sign is not defined (x and -x are one pose of a two_fold
+    object).
+
+    Parameters
+    ----------
+    points : array_like, (n, 3)
+        The instance's points (camera frame; any origin).
+    z : array_like, (3,)
+        The object's z axis (any length > 0).
+
+    Returns
+    -------
+    numpy.ndarray, (3,), float64, or None
+        A unit vector perpendicular to z, or None when the footprint has no direction: fewer
+        than 2 points, or a spread that is the same in every direction within 1e-9 (a disc, or
+        all points on the axis).
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    zh = np.asarray(z, dtype=np.float64)
+    zh = zh / np.linalg.norm(zh)
+    if len(p) < 2:
+        return None
+    a = _perpendicular(zh)
+    b = np.cross(zh, a)
+    q = np.stack([p @ a, p @ b], axis=1)
+    q -= q.mean(axis=0)
+    cov = q.T @ q / len(q)
+    values, vectors = np.linalg.eigh(cov)
+    if values[1] - values[0] <= 1e-9 * max(values[1], _TINY):
+        return None
+    u, v = vectors[:, 1]
+    x = u * a + v * b
+    return x / np.linalg.norm(x)
