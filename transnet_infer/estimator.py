@@ -13,7 +13,8 @@ import numpy as np
 from . import inputs
 from .errors import InputError, ModelError
 from .models import Category, Manifest, ModelSet
-from .pipeline import crop, normalize, points, rotation
+from .pipeline import DEFAULT_UPRIGHT_WITHIN, crop, normalize, points, rotation
+from .pipeline import support as plane
 from .results import FrameEstimate, InstanceEstimate, InstancePatches, SkippedInstance
 
 # A predicted extent below this is clamped: a box must have a volume, and no object of the six
@@ -39,6 +40,7 @@ class _Request:
     mask: np.ndarray
     given_depth: np.ndarray | None = None
     given_normals: np.ndarray | None = None
+    support: np.ndarray | None = None  # normal of the plane it stands on, if one was found
 
 
 class Estimator:
@@ -69,6 +71,12 @@ class Estimator:
         "int8" runs stage 1 through the folder's statically
         quantised ``stage1_int8`` graph (export/quantize.py, docs/PERFORMANCE.md); ModelError if
         the folder has none. A combination that cannot run is an InputError naming ``precision``.
+    upright_within : float or None
+        Degrees. An instance whose estimated z is within this angle of the normal of the plane
+        it stands on (fitted to the raw depth around its mask: the table, which the sensor sees
+        where it cannot see glass) takes that normal as its z; x is made orthogonal to it. Default
+        30; None or 0 turns it off (objects that are not upright on a surface, e.g. held in a
+        hand). docs/SPEC.md §2.7.
     backend : {"onnxruntime", "openvino"}
         What runs the graphs. "openvino" needs the optional extra (``pip install
         'transnet-infer[openvino]'``; MissingDependencyError otherwise) and is imported only then.
@@ -91,8 +99,10 @@ class Estimator:
         chunk_size: int = DEFAULT_CHUNK,
         precision: str = "fp32",
         backend: str = "onnxruntime",
+        upright_within: float | None = DEFAULT_UPRIGHT_WITHIN,
     ):
         num_points = inputs.check_int(num_points, "num_points", allow_none=True)
+        upright_within = inputs.check_angle(upright_within, "upright_within")
         seed = inputs.check_int(seed, "seed", minimum=0)
         chunk_size = inputs.check_int(chunk_size, "chunk_size")
         self._models = ModelSet(models, providers=providers, threads=threads, precision=precision, backend=backend)
@@ -105,6 +115,7 @@ class Estimator:
         self.num_points = num_points if num_points is not None else self.manifest.num_points
         self.seed = seed
         self.chunk_size = chunk_size
+        self.upright_within = upright_within
 
     @property
     def manifest(self) -> Manifest:
@@ -206,7 +217,8 @@ class Estimator:
         given_normals = None if normals is None else inputs.check_normals(normals, shape)
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
-        cropped = _cropper(self.manifest, rgb, depth_m, given_depth, given_normals)
+        support = None if self.upright_within is None else (K, self.seed)
+        cropped = _cropper(self.manifest, rgb, depth_m, given_depth, given_normals, support)
         requests, skipped = self._requests(masks, categories, scores, shape, cropped)
         timings["crop"] = time.perf_counter() - t0
 
@@ -339,6 +351,7 @@ class Estimator:
             np.where(finite & ~axial, z_conf, 1.0),
             np.where(axial | ~finite, 0.0, x_conf),
         )
+        R = _upright(R, [r.support if finite[i] else None for i, r in enumerate(keep)], self.upright_within)
         for i, r in enumerate(keep):
             if finite[i] and r.category.x_axis == "footprint":
                 R[i] = _x_from_footprint(R[i], xyz[i])
@@ -375,7 +388,7 @@ class Estimator:
 
 
 def _cropper(m: Manifest, rgb: np.ndarray, depth_m: np.ndarray, given_depth: np.ndarray | None = None,
-             given_normals: np.ndarray | None = None):
+             given_normals: np.ndarray | None = None, support: tuple[np.ndarray, int] | None = None):
     """``cropped(key, mask, category, score)``: the request of one instance, its patches cut from the frame."""
 
     def cropped(object_id: int, mask: np.ndarray, category: Category, score: float) -> _Request:
@@ -384,9 +397,26 @@ def _cropper(m: Manifest, rgb: np.ndarray, depth_m: np.ndarray, given_depth: np.
             object_id, category, score, box, *crop.crop_instance(rgb, depth_m, mask, box),
             None if given_depth is None else crop.crop_patch(given_depth, box, cv2.INTER_NEAREST),
             None if given_normals is None else crop.crop_patch(given_normals, box, cv2.INTER_NEAREST),
+            None if support is None else plane.support_normal(depth_m, support[0], mask, support[1], object_id),
         )
 
     return cropped
+
+
+def _upright(R: np.ndarray, normals: list[np.ndarray | None], within: float | None) -> np.ndarray:
+    """R with z replaced by the support normal where one was found within ``within`` degrees of R's
+    z (x made orthogonal to it); the others unchanged."""
+    found = np.array([n is not None for n in normals])
+    if within is None or not found.any():
+        return R
+    n = np.stack([v if v is not None else R[i][:, 2] for i, v in enumerate(normals)])
+    z = R[:, :, 2]
+    angle = np.degrees(np.arctan2(np.linalg.norm(np.cross(z, n), axis=1), np.einsum("ij,ij->i", z, n)))
+    snap = found & (angle <= within)
+    if snap.any():
+        R = R.copy()
+        R[snap] = rotation.rotation_from_axes(n[snap], R[snap][:, :, 0], 1.0, 0.0)
+    return R
 
 
 def _x_from_footprint(R: np.ndarray, xyz: np.ndarray) -> np.ndarray:

@@ -48,6 +48,15 @@ def check_int(value: Any, argument: str, minimum: int = 1, allow_none: bool = Fa
     return int(value)
 
 
+def check_angle(value: Any, argument: str) -> float | None:
+    """An angle in degrees in [0, 90], or None; 0 and None both mean "off" (returned as None)."""
+    if value is None:
+        return None
+    if not is_number(value) or not 0 <= float(value) <= 90:
+        raise InputError(argument, f"must be an angle in degrees in [0, 90] (0 or None: off), got {value!r}")
+    return float(value) or None
+
+
 def check_positive(value: Any, argument: str, what: str = "number") -> float:
     """``value`` as a float if it is a finite number > 0."""
     if not is_number(value) or not np.isfinite(value) or value <= 0:

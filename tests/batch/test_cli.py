@@ -482,3 +482,23 @@ def test_check_finds_the_bundled_example_and_fails_clearly_without_it(tmp_path, 
     monkeypatch.setattr(check, "__file__", str(tmp_path / "site" / "transnet_infer" / "cli" / "check.py"))
     with pytest.raises(DatasetError, match="no bundled example scene .* give --example DIR"):
         check.bundled_example()
+
+
+def test_upright_within_reaches_the_estimator_and_is_checked(clearpose, baseline, tmp_path, capsys):
+    """--upright-within 0 runs without the support plane: the answers of Estimator(upright_within=None)."""
+    from transnet_infer.io.sources import InputSource
+
+    out = tmp_path / "off"
+    args = ["predict", str(clearpose), "-o", str(out), "--threads", "1", "--upright-within", "0", *MODEL_ARGS]
+    assert main(args) == 0
+    source = InputSource(clearpose)
+    got = load_jsonl(out / "predictions.jsonl")[0]
+    frame = source.load(got["frame"])
+    want = Estimator(threads=1, upright_within=None).estimate(frame.rgb, frame.depth, frame.K, frame.label,
+                                                              frame.categories)
+    for w, g in zip(want.instances, got["objects"], strict=True):
+        np.testing.assert_allclose(w.R, g["R"], atol=1e-12)
+    with pytest.raises(SystemExit) as exc:
+        main(["predict", str(clearpose), "-o", str(tmp_path / "bad"), "--upright-within", "95"])
+    assert exc.value.code == 2
+    assert "--upright-within: expected degrees in [0, 90], got 95.0" in capsys.readouterr().err

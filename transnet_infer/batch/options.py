@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import TransNetError
+from ..pipeline import DEFAULT_UPRIGHT_WITHIN
 from .output import DEFAULT_BOP_DATASET, DEFAULT_BOP_METHOD
 
 VIS_DIR = "vis"
@@ -61,6 +62,7 @@ class PredictOptions:
     threads: int | None = None
     num_points: int | None = None
     seed: int = 0
+    upright_within: float | None = DEFAULT_UPRIGHT_WITHIN
     precision: str = "fp32"
     backend: str = "onnxruntime"
     workers: int = 1
@@ -134,6 +136,7 @@ def make_estimator(opts: PredictOptions, threads: int | None):
 
     try:
         return Estimator(opts.models, providers=opts.providers, threads=threads, num_points=opts.num_points,
-                         seed=opts.seed, precision=opts.precision, backend=opts.backend)
+                         seed=opts.seed, precision=opts.precision, backend=opts.backend,
+                         upright_within=opts.upright_within)
     except TransNetError as exc:
         raise SetupError(str(exc)) from exc

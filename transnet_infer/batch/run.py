@@ -24,6 +24,7 @@ from ..errors import (
 )
 from ..inputs import is_integer
 from ..io.sources import InputSource
+from ..pipeline import DEFAULT_UPRIGHT_WITHIN
 from .local import parallel_records, serial_records
 from .options import DEFAULT_BATCH_SIZE, ENGINES, PredictOptions, RayOptions, SetupError, Summary, vis_path
 from .output import (
@@ -187,6 +188,7 @@ def predict_dataset(
     threads: int | None = None,
     num_points: int | None = None,
     seed: int = 0,
+    upright_within: float | None = DEFAULT_UPRIGHT_WITHIN,
     precision: str = "fp32",
     backend: str = "onnxruntime",
     workers: int = 1,
@@ -237,7 +239,8 @@ def predict_dataset(
         input=Path(input), out=Path(out), vis=vis, bop=bop, bop_method=bop_method, bop_dataset=bop_dataset,
         overwrite=overwrite, fail_fast=fail_fast,
         models=Path(models) if models is not None else None, providers=providers, threads=threads,
-        num_points=num_points, seed=seed, precision=precision, backend=backend, workers=workers, progress=progress,
+        num_points=num_points, seed=seed, upright_within=upright_within, precision=precision, backend=backend,
+        workers=workers, progress=progress,
         ray=ray,
     )
     return run_predict(opts, out_stream=out_stream or sys.stdout, err_stream=err_stream or sys.stderr)

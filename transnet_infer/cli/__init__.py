@@ -13,6 +13,7 @@ from pathlib import Path
 
 from .. import __version__
 from ..errors import EXIT_INTERRUPTED
+from ..pipeline import DEFAULT_UPRIGHT_WITHIN
 
 
 def _positive_int(text: str) -> int:
@@ -22,6 +23,16 @@ def _positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _angle(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected degrees in [0, 90], got {text!r}") from None
+    if not 0 <= value <= 90:
+        raise argparse.ArgumentTypeError(f"expected degrees in [0, 90], got {value}")
     return value
 
 
@@ -58,6 +69,9 @@ def _estimator_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--num-points", type=_positive_int, metavar="N",
                         help="points sampled per instance (default: the manifest's num_points)")
     parser.add_argument("--seed", type=_non_negative_int, default=0, help="seed of the point sampling (default 0)")
+    parser.add_argument("--upright-within", type=_angle, default=DEFAULT_UPRIGHT_WITHIN, metavar="DEG",
+                        help="an estimated z within DEG degrees of the normal of the plane the object stands on "
+                             f"takes that normal (default {DEFAULT_UPRIGHT_WITHIN:g}; 0: off)")
     _backend_options(parser)
 
 

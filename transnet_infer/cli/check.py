@@ -127,6 +127,7 @@ def run_check(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="transnet-check-") as tmp:
         opts = PredictOptions(input=dataset, out=Path(tmp), models=args.models, providers=args.providers,
                               threads=args.threads, num_points=args.num_points, seed=args.seed,
+                              upright_within=args.upright_within,
                               precision=args.precision, backend=args.backend, overwrite=True)
         status = run_predict(opts)
         if status not in (EXIT_OK, EXIT_FAILED):

@@ -30,6 +30,7 @@ def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
             args.input, args.out, engine=args.engine, vis=args.vis, bop=args.bop, bop_method=args.bop_method,
             bop_dataset=args.bop_dataset, overwrite=args.overwrite, fail_fast=args.fail_fast, models=args.models,
             providers=args.providers, threads=args.threads, num_points=args.num_points, seed=args.seed,
+            upright_within=args.upright_within,
             precision=args.precision, backend=args.backend, workers=args.workers,
             progress=sys.stdout.isatty() and not args.no_progress, **(ray if args.engine == "ray" else {}),
         )
