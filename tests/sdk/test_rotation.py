@@ -252,16 +252,27 @@ def _box_surface(rng, a: float, b: float, h: float, n: int) -> np.ndarray:
                            for (_, f), k in zip(faces, counts, strict=True)])
 
 
-def _brute_force_direction(points: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """The in-plane direction of largest variance, by trying every tenth of a degree."""
+def _plane_basis(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     zh = z / np.linalg.norm(z)
     a = np.cross(zh, [1.0, 0.0, 0.0] if abs(zh[0]) < 0.9 else [0.0, 1.0, 0.0])
     a /= np.linalg.norm(a)
-    b = np.cross(zh, a)
-    angles = np.radians(np.arange(0.0, 180.0, 0.1))
+    return a, np.cross(zh, a)
+
+
+def _rectangle(points: np.ndarray, z: np.ndarray, d: np.ndarray) -> tuple[float, float]:
+    """Extents along d and across it (in the plane perpendicular to z) of the points' projection."""
+    e = np.cross(z / np.linalg.norm(z), d)
+    return float(np.ptp(points @ d)), float(np.ptp(points @ e))
+
+
+def _brute_force_min_area(points: np.ndarray, z: np.ndarray) -> float:
+    """The least area of a rectangle holding the projected points, trying every hundredth of a degree."""
+    a, b = _plane_basis(z)
+    angles = np.radians(np.arange(0.0, 90.0, 0.01))
     dirs = np.cos(angles)[:, None] * a + np.sin(angles)[:, None] * b
-    centred = points - points.mean(axis=0)
-    return dirs[np.argmax(((centred @ dirs.T) ** 2).sum(axis=0))]
+    perp = -np.sin(angles)[:, None] * a + np.cos(angles)[:, None] * b
+    along, across = points @ dirs.T, points @ perp.T
+    return float((np.ptp(along, axis=0) * np.ptp(across, axis=0)).min())
 
 
 @settings(deadline=None, derandomize=True, max_examples=60)
@@ -278,26 +289,42 @@ def test_footprint_axis_is_the_longer_side_of_a_posed_box(q, ratio, b, h_ratio, 
 
 @settings(deadline=None, derandomize=True, max_examples=60)
 @given(quaternions, st.integers(3, 300), st.integers(0, 2**31 - 1))
-def test_footprint_axis_maximises_the_spread_as_a_brute_force_search_does(q, n, seed):
+def test_footprint_axis_is_the_long_side_of_the_least_rectangle_as_a_brute_force_search_finds(q, n, seed):
     rng = np.random.default_rng(seed)
     z = quaternion_matrix(q)[:, 2]
     pts = rng.normal(size=(n, 3)) * rng.uniform(0.01, 0.2, 3)
     x = footprint_axis(pts, z)
     assume(x is not None)
-    want = _brute_force_direction(pts, z)
-    centred = pts - pts.mean(axis=0)
-    # Same spread as the best of the searched directions (0.1-degree grid), to its resolution.
-    spread = lambda d: float(((centred @ d) ** 2).sum())  # noqa: E731
-    assert spread(x) >= spread(want) * (1 - 1e-5)
+    along, across = _rectangle(pts, z, x)
+    assert along >= across  # x is the longer side
+    # No rectangle of the 0.01-degree grid is smaller (the exact optimum lies between grid angles).
+    assert along * across <= _brute_force_min_area(pts, z) * (1 + 1e-9)
 
 
-def test_footprint_axis_ignores_the_spread_along_z_and_has_no_answer_without_a_direction():
+def test_footprint_axis_ignores_z_and_has_no_answer_without_a_longer_side():
     rng = np.random.default_rng(0)
     u, v = np.meshgrid(np.linspace(-0.02, 0.02, 5), np.linspace(-0.05, 0.05, 11))
     pts = np.c_[u.ravel(), v.ravel(), rng.uniform(-1.0, 1.0, u.size)]  # a grid: no covariance of x and y
     x = footprint_axis(pts, [0.0, 0.0, 1.0])
     assert abs(abs(x[1]) - 1.0) < 1e-9  # the long side (y here), not the far longer z
-    assert footprint_axis(pts[:1], [0.0, 0.0, 1.0]) is None
+    assert footprint_axis(pts[:2], [0.0, 0.0, 1.0]) is None
     assert footprint_axis(np.c_[np.zeros(10), np.zeros(10), np.arange(10.0)], [0.0, 0.0, 1.0]) is None
     square = np.array([[1.0, 1.0, 0.0], [-1.0, 1.0, 0.0], [1.0, -1.0, 0.0], [-1.0, -1.0, 0.0]])
     assert footprint_axis(square, [0.0, 0.0, 1.0]) is None  # the same spread in every direction
+
+
+def test_footprint_axis_of_a_box_seen_from_a_corner_is_its_long_side_where_the_spread_is_not():
+    """The top, a long and a short side face in view, the points unevenly spread over them (as a
+    camera samples faces it sees at different slants): the least rectangle is the box's
+    footprint, while the direction of largest spread leans toward the short face's points."""
+    rng = np.random.default_rng(0)
+    a, b = 0.12, 0.09
+    top = np.c_[rng.uniform(-a / 2, a / 2, 150), rng.uniform(-b / 2, b / 2, 150), np.zeros(150)]
+    long_face = np.c_[rng.uniform(-a / 2, a / 2, 300), np.full(300, -b / 2), rng.uniform(-0.04, 0.0, 300)]
+    short_face = np.c_[np.full(400, a / 2), rng.uniform(-b / 2, b / 2, 400), rng.uniform(-0.04, 0.0, 400)]
+    pts = np.concatenate([top, long_face, short_face])
+    x = footprint_axis(pts, [0.0, 0.0, 1.0])
+    assert abs(x[0]) > np.cos(np.radians(0.01))
+    centred = pts[:, :2] - pts[:, :2].mean(axis=0)
+    spread = np.linalg.eigh(centred.T @ centred)[1][:, 1]
+    assert abs(spread[0]) < np.cos(np.radians(20.0))  # the largest spread: more than 20 degrees off

@@ -9,6 +9,7 @@ confidence, so the more confident axis moves less. R's columns are then the obje
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from ..errors import InputError
@@ -138,13 +139,14 @@ def rotation_from_axes(z, x, c_z, c_x) -> np.ndarray:
 
 
 def footprint_axis(points, z) -> np.ndarray | None:
-    """The direction of largest spread of a point set seen along an axis: a box's longer side.
+    """The longer side of the smallest rectangle holding a point set seen along an axis.
 
-    The points are projected onto the plane perpendicular to ``z``; the result is the principal
-    direction of their 2 x 2 covariance in that plane. For a box standing on its base (z up) this
-    is the longer horizontal side, the x axis of docs/SPEC.md §1.4, whatever the box's shape in
-    the network's training set; its sign is not defined (x and -x are one pose of a two_fold
-    object).
+    The points are projected onto the plane perpendicular to ``z``; of the rectangles that hold
+    the projection, the one of least area has a side along an edge of its convex hull, so each
+    hull edge's direction is tried. For a box standing on its base (z up) the result is its longer
+    horizontal side, the x axis of docs/SPEC.md §1.4, also when only part of the box is seen (the
+    rectangle spans the visible corners, where the spread of the points leans toward the part in
+    view); its sign is not defined (x and -x are one pose of a two_fold object).
 
     Parameters
     ----------
@@ -156,23 +158,37 @@ def footprint_axis(points, z) -> np.ndarray | None:
     Returns
     -------
     numpy.ndarray, (3,), float64, or None
-        A unit vector perpendicular to z, or None when the footprint has no direction: fewer
-        than 2 points, or a spread that is the same in every direction within 1e-9 (a disc, or
-        all points on the axis).
+        A unit vector perpendicular to z, or None when the footprint has no longer side: fewer
+        than 3 points, points on one line, or a square rectangle (sides equal within 1e-9).
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     zh = np.asarray(z, dtype=np.float64)
     zh = zh / np.linalg.norm(zh)
-    if len(p) < 2:
+    if len(p) < 3:
         return None
     a = _perpendicular(zh)
     b = np.cross(zh, a)
     q = np.stack([p @ a, p @ b], axis=1)
     q -= q.mean(axis=0)
-    cov = q.T @ q / len(q)
-    values, vectors = np.linalg.eigh(cov)
-    if values[1] - values[0] <= 1e-9 * max(values[1], _TINY):
+    scale = np.abs(q).max()
+    if scale <= _TINY:
         return None
-    u, v = vectors[:, 1]
-    x = u * a + v * b
+    # OpenCV's hull on float32 copies scaled to O(1); the corners are then taken in float64.
+    hull = q[cv2.convexHull((q / scale).astype(np.float32), returnPoints=False)[:, 0]]
+    if len(hull) < 3:
+        return None
+    edges = np.roll(hull, -1, axis=0) - hull
+    length = np.linalg.norm(edges, axis=1)
+    keep = length > _TINY * scale
+    u = edges[keep] / length[keep, None]
+    v = np.stack([-u[:, 1], u[:, 0]], axis=1)
+    along, across = hull @ u.T, hull @ v.T
+    extent_u = along.max(axis=0) - along.min(axis=0)
+    extent_v = across.max(axis=0) - across.min(axis=0)
+    best = int(np.argmin(extent_u * extent_v))
+    eu, ev = extent_u[best], extent_v[best]
+    if min(eu, ev) <= _TINY * scale or abs(eu - ev) <= 1e-9 * max(eu, ev):
+        return None
+    d = u[best] if eu > ev else v[best]
+    x = d[0] * a + d[1] * b
     return x / np.linalg.norm(x)
