@@ -53,6 +53,7 @@ from transnet_infer.models import (
     METADATA_STAGE_KEY,
     X_AXIS_SOURCES,
     sha256_file,
+    x_axis_allowed,
 )
 from transnet_infer.pipeline.points import POINT_FEATURES
 
@@ -126,7 +127,7 @@ def _category_table(mean_sizes: Mapping[str, Sequence[float]], x_axes: Mapping[s
     rows = []
     for c in CATEGORIES:
         x_axis = x_axes.get(c.name, "network")
-        if x_axis not in X_AXIS_SOURCES or (x_axis == "footprint" and c.symmetry == "axial"):
+        if not x_axis_allowed(x_axis, c.symmetry):
             raise InputError(f"x_axes[{c.name!r}]", f"must be one of {X_AXIS_SOURCES} ('footprint' only for a "
                                                     f"category with an x axis), got {x_axis!r}")
         rows.append({"id": c.id, "name": c.name, "symmetry": c.symmetry,

@@ -37,9 +37,15 @@ STAGES = ("stage1", "stage2")
 # Optional graph entries: a replacement for one stage, picked by ModelSet(precision=...).
 INT8_ENTRY = "stage1_int8"
 GRAPH_ENTRIES = (*STAGES, INT8_ENTRY)
-# Where a category's x axis comes from: stage 2's x decoder, or the principal direction of the
-# instance's points about the estimated z (``pipeline.rotation.footprint_axis``; docs/SPEC.md §6).
+# Where a category's x axis comes from: stage 2's x decoder, or the longer side of the least
+# rectangle holding the instance's points seen along the estimated z
+# (``pipeline.rotation.footprint_axis``; docs/SPEC.md §2.6, §6).
 X_AXIS_SOURCES = ("network", "footprint")
+
+
+def x_axis_allowed(x_axis: object, symmetry: str) -> bool:
+    """Whether a category of ``symmetry`` may take its x axis from ``x_axis`` (axial ones have none)."""
+    return x_axis in X_AXIS_SOURCES and not (x_axis == "footprint" and symmetry == "axial")
 
 
 @dataclass(frozen=True)
@@ -231,7 +237,7 @@ def _parse_category(c: Any, source: object, i: int) -> Category:
             source, f"categories[{i}] = ({cid}, {name!r}, {symmetry!r}) disagrees with the SPEC category table"
         )
     x_axis = c.get("x_axis", "network")
-    if x_axis not in X_AXIS_SOURCES or (x_axis == "footprint" and symmetry == "axial"):
+    if not x_axis_allowed(x_axis, symmetry):
         raise get._bad("x_axis", f"one of {X_AXIS_SOURCES} ('footprint' only for a category with an x axis)")
     return Category(cid, name, symmetry, get.vector("mean_size", 3, positive=True), x_axis)
 

@@ -90,6 +90,31 @@ class CropBox:
         return self.to_image(i, j)
 
 
+def mask_bounds(mask) -> tuple[int, int, int, int]:
+    """Inclusive pixel bounding box ``(v0, v1, u0, u1)`` (rows, then columns) of a mask.
+
+    Parameters
+    ----------
+    mask : array_like, shape (H, W)
+        Boolean, or numeric where non-zero is inside.
+
+    Raises
+    ------
+    InputError
+        For an empty mask.
+    """
+    m = np.asarray(mask)
+    if m.dtype != np.bool_:
+        m = m != 0
+    rows = np.flatnonzero(m.any(axis=1))
+    if rows.size == 0:
+        raise InputError("mask", "is empty (no pixel inside)")
+    v0, v1 = int(rows[0]), int(rows[-1])
+    # The columns from the mask's rows only: a second pass over a band, not over the image.
+    cols = np.flatnonzero(m[v0 : v1 + 1].any(axis=0))
+    return v0, v1, int(cols[0]), int(cols[-1])
+
+
 def box_from_mask(mask, crop_scale: float, min_crop_px: float, patch_size: int, jitter=None) -> CropBox:
     """Square crop box of an instance mask.
 
@@ -120,16 +145,7 @@ def box_from_mask(mask, crop_scale: float, min_crop_px: float, patch_size: int, 
     InputError
         For an empty mask or a malformed jitter (training's own argument).
     """
-    m = np.asarray(mask)
-    if m.dtype != np.bool_:
-        m = m != 0
-    rows = np.flatnonzero(m.any(axis=1))
-    if rows.size == 0:
-        raise InputError("mask", "is empty (no pixel inside)")
-    v0, v1 = int(rows[0]), int(rows[-1])
-    # The columns from the mask's rows only: a second pass over a band, not over the image.
-    cols = np.flatnonzero(m[v0 : v1 + 1].any(axis=0))
-    u0, u1 = int(cols[0]), int(cols[-1])
+    v0, v1, u0, u1 = mask_bounds(mask)
     cx, cy = (u0 + u1) / 2, (v0 + v1) / 2
     side = max(max(u1 - u0 + 1, v1 - v0 + 1) * float(crop_scale), float(min_crop_px))
     if jitter is not None:

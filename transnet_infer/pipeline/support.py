@@ -11,6 +11,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from .crop import mask_bounds
+
 # The ring around the mask whose raw depth is fitted: out to RING_SCALE x the mask's larger pixel
 # extent (at least MIN_RING_PX), less GAP_PX next to the mask, where depth edges and the object's
 # own rim sit.
@@ -52,10 +54,7 @@ def support_normal(depth: np.ndarray, K: np.ndarray, mask: np.ndarray, seed: int
         toward the camera; None when the ring has fewer than ``MIN_POINTS`` valid depths or no
         plane holds ``MIN_INLIERS`` of them.
     """
-    rows = np.flatnonzero(mask.any(axis=1))
-    v0, v1 = int(rows[0]), int(rows[-1])
-    cols = np.flatnonzero(mask[v0 : v1 + 1].any(axis=0))
-    u0, u1 = int(cols[0]), int(cols[-1])
+    v0, v1, u0, u1 = mask_bounds(mask)
     side = max(u1 - u0 + 1, v1 - v0 + 1)
     r = max(MIN_RING_PX, round(RING_SCALE * side))
     h, w = mask.shape
