@@ -48,10 +48,12 @@ from export.nets.stage2 import NUM_POINT_FEATURES
 from transnet_infer.categories import CATEGORIES
 from transnet_infer.errors import InputError, ModelError, TransNetError
 from transnet_infer.models import (
+    DEFAULT_REST_WEIGHT,
     FORMAT_VERSION,
     METADATA_MANIFEST_KEY,
     METADATA_STAGE_KEY,
     X_AXIS_SOURCES,
+    rest_weight_allowed,
     sha256_file,
     x_axis_allowed,
 )
@@ -66,6 +68,12 @@ DEFAULT_DEPTH_NORM: Mapping[str, float] = {"range_min": 0.1, "range_max": 3.0, "
 # on shapes the network never saw, where the x decoder does not (docs/RESULTS.md, "The container's x
 # axis from its footprint"). Every other category takes the network's x.
 DEFAULT_X_AXES: Mapping[str, str] = {"container": "footprint"}
+# How far an upright instance's centre moves toward resting on its support plane (docs/SPEC.md
+# §2.7), per category; unnamed ones take the runtime's DEFAULT_REST_WEIGHT (half way). The bottle's
+# height, which the rested centre inherits, is stage 2's least reliable: on training scenes its 2cm
+# fell at every weight above 0, the other categories' rose (docs/RESULTS.md, "t from the support
+# plane").
+DEFAULT_REST_WEIGHTS: Mapping[str, float] = {"bottle": 0.0}
 PROVENANCE_REQUIRED = ("trained", "data_seed", "data", "command")
 CHECKPOINT_FORMATS = {stage: f"transnet_infer.checkpoint.{stage}" for stage in ("stage1", "stage2")}
 _BUILDERS = {"stage1": Stage1Net.from_config, "stage2": stage2_from_config}
@@ -115,9 +123,10 @@ def _finite_floats(name: str, values: object, length: int, positive: bool = Fals
     return out
 
 
-def _category_table(mean_sizes: Mapping[str, Sequence[float]], x_axes: Mapping[str, str]) -> list[dict]:
+def _category_table(mean_sizes: Mapping[str, Sequence[float]], x_axes: Mapping[str, str],
+                    rest_weights: Mapping[str, float]) -> list[dict]:
     known = {c.name for c in CATEGORIES}
-    for argument, table in (("mean_sizes", mean_sizes), ("x_axes", x_axes)):
+    for argument, table in (("mean_sizes", mean_sizes), ("x_axes", x_axes), ("rest_weights", rest_weights)):
         unknown = sorted(set(table) - known)
         if unknown:
             raise InputError(argument, f"unknown categories {unknown}; known {sorted(known)}")
@@ -130,9 +139,12 @@ def _category_table(mean_sizes: Mapping[str, Sequence[float]], x_axes: Mapping[s
         if not x_axis_allowed(x_axis, c.symmetry):
             raise InputError(f"x_axes[{c.name!r}]", f"must be one of {X_AXIS_SOURCES} ('footprint' only for a "
                                                     f"category with an x axis), got {x_axis!r}")
+        rest_weight = rest_weights.get(c.name, DEFAULT_REST_WEIGHT)
+        if not rest_weight_allowed(rest_weight):
+            raise InputError(f"rest_weights[{c.name!r}]", f"must be a number in [0, 1], got {rest_weight!r}")
         rows.append({"id": c.id, "name": c.name, "symmetry": c.symmetry,
                      "mean_size": _finite_floats(f"mean_sizes[{c.name!r}]", mean_sizes[c.name], 3, positive=True),
-                     "x_axis": x_axis})
+                     "x_axis": x_axis, "rest_weight": float(rest_weight)})
     return rows
 
 
@@ -220,6 +232,7 @@ def export_models(
     depth_norm: Mapping[str, float] = DEFAULT_DEPTH_NORM,
     run_dir: str | os.PathLike | None = None,
     x_axes: Mapping[str, str] = DEFAULT_X_AXES,
+    rest_weights: Mapping[str, float] = DEFAULT_REST_WEIGHTS,
 ) -> Path:
     """Export both stages and write ``stage1.onnx``, ``stage2.onnx`` and ``manifest.json``.
 
@@ -247,6 +260,10 @@ def export_models(
     x_axes : mapping, optional
         Category name -> where the runtime takes its x axis from (``X_AXIS_SOURCES``); categories
         not named take the network's. Default ``DEFAULT_X_AXES``.
+    rest_weights : mapping, optional
+        Category name -> how far an upright instance's centre moves toward resting on its support
+        plane, in [0, 1] (docs/SPEC.md §2.7); categories not named take ``DEFAULT_REST_WEIGHT``.
+        Default ``DEFAULT_REST_WEIGHTS``.
 
     Returns
     -------
@@ -278,7 +295,7 @@ def export_models(
         "rgb_std": _finite_floats("rgb_std", rgb_std, 3, positive=True),
         "depth_norm": _check_depth_norm(depth_norm),
         "point_features": list(POINT_FEATURES),
-        "categories": _category_table(mean_sizes, x_axes),
+        "categories": _category_table(mean_sizes, x_axes, rest_weights),
         "provenance": {
             **portable_provenance(dict(provenance), Path.cwd() if run_dir is None else Path(run_dir)),
             "torch_version": torch.__version__.split("+")[0],
@@ -397,7 +414,15 @@ def _parse_args(argv: Sequence[str]) -> argparse.Namespace:
     parser.add_argument("--x-axes", type=json.loads, default=None, metavar="JSON",
                         help='where each category\'s x axis comes from, e.g. \'{"container": "network"}\' '
                              f"(default {json.dumps(DEFAULT_X_AXES)}; unnamed categories: network)")
+    parser.add_argument("--rest-weights", type=json.loads, default=None, metavar="JSON",
+                        help="how far each category's upright centre moves toward its support plane, 0-1, e.g. "
+                             f"'{{\"bottle\": 0.5}}' (default {json.dumps(DEFAULT_REST_WEIGHTS)}; unnamed "
+                             f"categories: {DEFAULT_REST_WEIGHT})")
     args = parser.parse_args(argv)
+    if args.rest_weights is None:
+        args.rest_weights = dict(DEFAULT_REST_WEIGHTS)
+    elif not isinstance(args.rest_weights, dict):
+        parser.error("--rest-weights must be a JSON object category -> number in [0, 1]")
     if args.x_axes is None:
         args.x_axes = dict(DEFAULT_X_AXES)
     elif not isinstance(args.x_axes, dict):
@@ -419,15 +444,17 @@ def reexport(args: argparse.Namespace, command: str) -> Path:
     m = load_manifest(args.from_models)
     stage1, stage2 = nets_from_onnx(args.from_models)
     # export_models adds torch_version, created_utc and git_commit afresh: the training export's
-    # commit is kept under its own name.
+    # commit is kept under its own name (from the first re-export on, it is already there).
     old = {k: v for k, v in m.provenance.items() if k not in ("torch_version", "created_utc", "git_commit")}
-    provenance = {**old, "trained_export_commit": m.provenance.get("git_commit"),
+    trained_commit = m.provenance.get("trained_export_commit", m.provenance.get("git_commit"))
+    provenance = {**old, "trained_export_commit": trained_commit,
                   "reexport_command": command, "command": m.provenance.get("command", "unrecorded")}
     return export_models(
         args.out, stage1, stage2, patch_size=m.patch_size, num_points=m.num_points,
         mean_sizes={c.name: list(c.mean_size) for c in m.categories}, provenance=provenance,
         crop_scale=m.crop_scale, min_crop_px=m.min_crop_px, rgb_mean=m.rgb_mean, rgb_std=m.rgb_std,
         depth_norm=m.raw["depth_norm"], run_dir=args.run_dir, x_axes=args.x_axes,
+        rest_weights=args.rest_weights,
     )
 
 
@@ -478,6 +505,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         manifest = export_models(
             args.out, stage1, stage2, patch_size=args.patch_size, num_points=args.num_points,
             mean_sizes=mean_sizes, provenance=provenance, run_dir=args.run_dir, x_axes=args.x_axes,
+        rest_weights=args.rest_weights,
         )
     except TransNetError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -40,7 +40,7 @@ class _Request:
     mask: np.ndarray
     given_depth: np.ndarray | None = None
     given_normals: np.ndarray | None = None
-    support: np.ndarray | None = None  # normal of the plane it stands on, if one was found
+    support: plane.Plane | None = None  # the plane it stands on, if one was found
 
 
 class Estimator:
@@ -74,9 +74,10 @@ class Estimator:
     upright_within : float or None
         Degrees. An instance whose estimated z is within this angle of the normal of the plane
         it stands on (fitted to the raw depth around its mask: the table, which the sensor sees
-        where it cannot see glass) takes that normal as its z; x is made orthogonal to it. Default
-        30; None or 0 turns it off (objects that are not upright on a surface, e.g. held in a
-        hand). docs/SPEC.md §2.7.
+        where it cannot see glass) takes that normal as its z; x is made orthogonal to it, and t
+        moves half way along its ray to where the box would stand on the plane. Default 30; None
+        or 0 turns it off (objects that are not upright on a surface, e.g. held in a hand).
+        docs/SPEC.md §2.7.
     backend : {"onnxruntime", "openvino"}
         What runs the graphs. "openvino" needs the optional extra (``pip install
         'transnet-infer[openvino]'``; MissingDependencyError otherwise) and is imported only then.
@@ -351,7 +352,8 @@ class Estimator:
             np.where(finite & ~axial, z_conf, 1.0),
             np.where(axial | ~finite, 0.0, x_conf),
         )
-        R = _upright(R, [r.support if finite[i] else None for i, r in enumerate(keep)], self.upright_within)
+        planes = [r.support if finite[i] else None for i, r in enumerate(keep)]
+        R, upright = _upright(R, [None if p is None else p.normal for p in planes], self.upright_within)
         for i, r in enumerate(keep):
             if finite[i] and r.category.x_axis == "footprint":
                 R[i] = _x_from_footprint(R[i], xyz[i])
@@ -362,6 +364,8 @@ class Estimator:
                 continue
             t = priors[i] + out2["t_res"][i].astype(np.float64)
             size = np.maximum(np.asarray(r.category.mean_size) + out2["s_res"][i], MIN_SIZE_M)
+            if upright[i]:
+                t, size = _rested(t, size, planes[i], r.category.rest_weight)
             estimates.append(
                 InstanceEstimate.make(r.object_id, r.category.name, R[i], t, size, r.score, z_conf[i], x_conf[i])
             )
@@ -397,18 +401,18 @@ def _cropper(m: Manifest, rgb: np.ndarray, depth_m: np.ndarray, given_depth: np.
             object_id, category, score, box, *crop.crop_instance(rgb, depth_m, mask, box),
             None if given_depth is None else crop.crop_patch(given_depth, box, cv2.INTER_NEAREST),
             None if given_normals is None else crop.crop_patch(given_normals, box, cv2.INTER_NEAREST),
-            None if support is None else plane.support_normal(depth_m, support[0], mask, support[1], object_id),
+            None if support is None else plane.support_plane(depth_m, support[0], mask, support[1], object_id),
         )
 
     return cropped
 
 
-def _upright(R: np.ndarray, normals: list[np.ndarray | None], within: float | None) -> np.ndarray:
-    """R with z replaced by the support normal where one was found within ``within`` degrees of R's
-    z (x made orthogonal to it); the others unchanged."""
+def _upright(R: np.ndarray, normals: list[np.ndarray | None], within: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """(R with z replaced by the support normal where one was found within ``within`` degrees of
+    R's z (x made orthogonal to it), the others unchanged; the bool mask of those replaced)."""
     found = np.array([n is not None for n in normals])
     if within is None or not found.any():
-        return R
+        return R, np.zeros(len(R), dtype=bool)
     n = np.stack([v if v is not None else R[i][:, 2] for i, v in enumerate(normals)])
     z = R[:, :, 2]
     angle = np.degrees(np.arctan2(np.linalg.norm(np.cross(z, n), axis=1), np.einsum("ij,ij->i", z, n)))
@@ -416,7 +420,21 @@ def _upright(R: np.ndarray, normals: list[np.ndarray | None], within: float | No
     if snap.any():
         R = R.copy()
         R[snap] = rotation.rotation_from_axes(n[snap], R[snap][:, :, 0], 1.0, 0.0)
-    return R
+    return R, snap
+
+
+def _rested(t: np.ndarray, size: np.ndarray, support: plane.Plane, weight: float) -> tuple[np.ndarray, np.ndarray]:
+    """(t, size) of an upright box on its support plane: t moved along its ray ``weight`` of the
+    way to where the box's bottom would lie on the plane (the category's ``rest_weight``), the
+    height then made to reach down to the plane; both unchanged where the weight is 0, the move
+    is ill-posed or it is over ``MAX_SHIFT_M``."""
+    rested = plane.rest_on(t, float(size[2]), support) if weight > 0 else None
+    if rested is None or np.linalg.norm(rested - t) > plane.MAX_SHIFT_M:
+        return t, size
+    t = t + weight * (rested - t)
+    size = size.copy()
+    size[2] = max(2.0 * (support.normal @ t - support.offset), MIN_SIZE_M)
+    return t, size
 
 
 def _x_from_footprint(R: np.ndarray, xyz: np.ndarray) -> np.ndarray:

@@ -48,16 +48,28 @@ def x_axis_allowed(x_axis: object, symmetry: str) -> bool:
     return x_axis in X_AXIS_SOURCES and not (x_axis == "footprint" and symmetry == "axial")
 
 
+# How far an upright instance's centre moves toward resting on its support plane when the
+# manifest does not say (docs/SPEC.md §2.7, §6.2): half way, the average of the two estimates.
+DEFAULT_REST_WEIGHT = 0.5
+
+
+def rest_weight_allowed(value: object) -> bool:
+    """Whether ``value`` is a rest weight: a real number (not a bool) in [0, 1]."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 <= value <= 1.0
+
+
 @dataclass(frozen=True)
 class Category:
     """A category as the models know it: its row of docs/SPEC.md §2.1, the size prior of its meshes,
-    and where its x axis comes from (``X_AXIS_SOURCES``; docs/SPEC.md §6)."""
+    where its x axis comes from (``X_AXIS_SOURCES``) and how far its centre moves toward its
+    support plane (``rest_weight``, docs/SPEC.md §2.7); docs/SPEC.md §6."""
 
     id: int
     name: str
     symmetry: str
     mean_size: tuple[float, float, float]
     x_axis: str = "network"
+    rest_weight: float = DEFAULT_REST_WEIGHT
 
 
 @dataclass(frozen=True)
@@ -239,7 +251,10 @@ def _parse_category(c: Any, source: object, i: int) -> Category:
     x_axis = c.get("x_axis", "network")
     if not x_axis_allowed(x_axis, symmetry):
         raise get._bad("x_axis", f"one of {X_AXIS_SOURCES} ('footprint' only for a category with an x axis)")
-    return Category(cid, name, symmetry, get.vector("mean_size", 3, positive=True), x_axis)
+    rest_weight = c.get("rest_weight", DEFAULT_REST_WEIGHT)
+    if not rest_weight_allowed(rest_weight):
+        raise get._bad("rest_weight", "a number in [0, 1]")
+    return Category(cid, name, symmetry, get.vector("mean_size", 3, positive=True), x_axis, float(rest_weight))
 
 
 def _parse_graph(g: Mapping[str, Any], source: object, stage: str) -> GraphSpec:

@@ -68,6 +68,10 @@ def test_missing_field_is_named(model_copy, field):
         (lambda d: d["stage1"].update(sha256="abc"), "stage1.sha256"),
         (lambda d: d["categories"][2].update(x_axis="pca"), r"categories\[2\].x_axis"),
         (lambda d: d["categories"][0].update(x_axis="footprint"), r"categories\[0\].x_axis.*only for a category"),
+        (lambda d: d["categories"][1].update(rest_weight=1.5), r"categories\[1\].rest_weight.*\[0, 1\]"),
+        (lambda d: d["categories"][1].update(rest_weight=float("nan")), r"categories\[1\].rest_weight"),
+        (lambda d: d["categories"][1].update(rest_weight="0.5"), r"categories\[1\].rest_weight"),
+        (lambda d: d["categories"][1].update(rest_weight=True), r"categories\[1\].rest_weight"),
     ],
 )
 def test_wrong_field_is_named(model_copy, edit, message):
@@ -83,6 +87,15 @@ def test_x_axis_source_is_read_and_defaults_to_the_network(model_copy):
     # A folder written before the field existed: every x from the network.
     edit_manifest(model_copy, lambda d: [c.pop("x_axis") for c in d["categories"]])
     assert {c.x_axis for c in load_manifest(model_copy).categories} == {"network"}
+
+
+def test_rest_weight_is_read_and_defaults_to_half_way(model_copy):
+    by_name = {c.name: c.rest_weight for c in load_manifest(model_copy).categories}
+    assert by_name == {"bottle": 0.0, "bowl": 0.5, "container": 0.5, "tableware": 0.5, "water_cup": 0.5,
+                       "wine_cup": 0.5}
+    # A folder written before the field existed: every category half way (docs/SPEC.md §2.7).
+    edit_manifest(model_copy, lambda d: [c.pop("rest_weight") for c in d["categories"]])
+    assert {c.rest_weight for c in load_manifest(model_copy).categories} == {0.5}
 
 
 def test_bad_json_is_refused(model_copy):

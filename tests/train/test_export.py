@@ -114,6 +114,9 @@ def test_manifest_hashes_shapes_and_metadata(exported):
     # The default sources of the x axis: the container's footprint, the network for the rest.
     assert {c["name"]: c["x_axis"] for c in manifest["categories"]} == {
         c.name: "footprint" if c.name == "container" else "network" for c in CATEGORIES}
+    # The default rest weights: the bottle's centre is not moved toward its plane, the others half way.
+    assert {c["name"]: c["rest_weight"] for c in manifest["categories"]} == {
+        c.name: 0.0 if c.name == "bottle" else 0.5 for c in CATEGORIES}
     assert manifest["provenance"]["torch_version"] == torch.__version__.split("+")[0]
     facts = {k: v for k, v in manifest.items() if k not in ("stage1", "stage2")}
     for stage, names in NAMES.items():
@@ -160,6 +163,9 @@ def test_failed_export_leaves_the_folder_as_it_was(exported, tmp_path):
     ({"x_axes": {"bottle": "footprint"}}, r"x_axes\['bottle'\].*only for a category with an x axis"),
     ({"x_axes": {"container": "pca"}}, r"x_axes\['container'\]"),
     ({"x_axes": {"beaker": "network"}}, "x_axes.*unknown categories"),
+    ({"rest_weights": {"bowl": -0.1}}, r"rest_weights\['bowl'\].*\[0, 1\]"),
+    ({"rest_weights": {"bowl": "half"}}, r"rest_weights\['bowl'\]"),
+    ({"rest_weights": {"beaker": 0.5}}, "rest_weights.*unknown categories"),
 ])
 def test_bad_arguments_are_refused_before_writing(tmp_path, change, match):
     stage1, stage2 = _narrow_nets()

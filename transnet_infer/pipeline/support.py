@@ -8,6 +8,8 @@ whenever the object stands upright, which stage 2's z only approximates.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 
@@ -30,10 +32,26 @@ MIN_POINTS = 50
 TOLERANCE_M = 0.003
 TOLERANCE_REL = 0.004
 MIN_INLIERS = 0.5
+# Resting an estimate on its plane moves it along its camera ray; where that ray meets the plane
+# at a grazing angle (|cos| to the normal below MIN_RAY_COS) an error of the plane moves it far,
+# and a move longer than MAX_SHIFT_M means the plane is not the one it stands on. (How far the
+# Estimator moves a centre toward its rested point is the category's ``rest_weight``, in the
+# manifest.)
+MIN_RAY_COS = 0.2
+MAX_SHIFT_M = 0.05
 
 
-def support_normal(depth: np.ndarray, K: np.ndarray, mask: np.ndarray, seed: int, key: int) -> np.ndarray | None:
-    """Unit normal of the dominant plane in the raw depth around an instance, toward the camera.
+@dataclass(frozen=True)
+class Plane:
+    """The points p with ``normal @ p == offset`` (camera frame, metres); ``normal`` is a unit
+    vector pointing toward the camera, so points above the surface have ``normal @ p > offset``."""
+
+    normal: np.ndarray
+    offset: float
+
+
+def support_plane(depth: np.ndarray, K: np.ndarray, mask: np.ndarray, seed: int, key: int) -> Plane | None:
+    """The dominant plane in the raw depth around an instance, its normal toward the camera.
 
     Parameters
     ----------
@@ -48,11 +66,11 @@ def support_normal(depth: np.ndarray, K: np.ndarray, mask: np.ndarray, seed: int
 
     Returns
     -------
-    numpy.ndarray, (3,), float64, or None
-        The normal (camera frame) of the least-squares plane through the inliers of the best of
-        ``ITERATIONS`` planes through random triples of ring points, oriented so that it points
-        toward the camera; None when the ring has fewer than ``MIN_POINTS`` valid depths or no
-        plane holds ``MIN_INLIERS`` of them.
+    Plane or None
+        The least-squares plane through the inliers of the best of ``ITERATIONS`` planes through
+        random triples of ring points (its normal float64, oriented toward the camera); None
+        when the ring has fewer than ``MIN_POINTS`` valid depths or no plane holds
+        ``MIN_INLIERS`` of them.
     """
     v0, v1, u0, u1 = mask_bounds(mask)
     side = max(u1 - u0 + 1, v1 - v0 + 1)
@@ -93,4 +111,35 @@ def support_normal(depth: np.ndarray, K: np.ndarray, mask: np.ndarray, seed: int
     q = p[best]
     c = q.mean(axis=0)
     normal = np.linalg.eigh((q - c).T @ (q - c))[1][:, 0]
-    return -normal if normal @ c > 0 else normal
+    if normal @ c > 0:
+        normal = -normal
+    return Plane(normal, float(normal @ c))
+
+
+def rest_on(t: np.ndarray, height: float, plane: Plane, min_cos: float = MIN_RAY_COS) -> np.ndarray | None:
+    """The point of t's camera ray at ``height / 2`` above ``plane``: an upright box's centre
+    when its bottom face lies on the plane.
+
+    Parameters
+    ----------
+    t : numpy.ndarray, (3,)
+        Estimated centre, camera frame, metres (z > 0).
+    height : float
+        The box's extent along the plane's normal, metres.
+    plane : Plane
+    min_cos : float
+        The smallest |cos| between the ray and the normal that is answered.
+
+    Returns
+    -------
+    numpy.ndarray, (3,), float64, or None
+        ``s * t`` with ``normal @ (s * t) == offset + height / 2``; None where the ray meets the
+        plane at a grazing angle or the point would not lie in front of the camera.
+    """
+    t = np.asarray(t, dtype=np.float64)
+    length = float(np.linalg.norm(t))
+    cos = float(plane.normal @ t) / length if length > 0 else 0.0
+    if abs(cos) < min_cos:
+        return None
+    scale = (plane.offset + height / 2) / (cos * length)
+    return scale * t if scale > 0 else None
