@@ -78,16 +78,21 @@ def test_no_answer_without_enough_depth_around_and_the_same_answer_for_the_same_
     assert support_plane(depth, K, disc(3, 3, 10), 0, 7) is not None
 
 
-def test_the_estimator_takes_the_table_normal_as_z_when_the_network_is_near_it(monkeypatch):
-    # A synthetic frame's network answer need not be near the table: no bound on the move here
-    # (test_a_plane_far_from_the_estimate_leaves_t tests the bound).
-    monkeypatch.setattr(support, "MAX_SHIFT_M", 1.0)
-    n = table_normal(20.0, 45.0)
+def glass_on_table(tilt: float, azimuth: float):
+    """(table normal, raw depth, mask, rgb, label) of one glass instance (key 4) on a table 0.8 m away."""
+    n = table_normal(tilt, azimuth)
     depth = plane_depth(n, np.array([0.0, 0.0, 0.8])).astype(np.float32)
     mask = disc(160, 120, 20)
     depth[mask] = 0.0
     rgb = np.random.default_rng(0).integers(0, 255, (H, W, 3), dtype=np.uint8)
-    label = mask.astype(np.int32) * 4
+    return n, depth, mask, rgb, mask.astype(np.int32) * 4
+
+
+def test_the_estimator_takes_the_table_normal_as_z_when_the_network_is_near_it(monkeypatch):
+    # A synthetic frame's network answer need not be near the table: no bound on the move here
+    # (test_a_plane_farther_than_the_bound_leaves_t tests the bound).
+    monkeypatch.setattr(support, "MAX_SHIFT_M", 1.0)
+    n, depth, mask, rgb, label = glass_on_table(20.0, 45.0)
     plain = Estimator(upright_within=None).estimate(rgb, depth, K, label, {4: "water_cup"}).instances[0]
     from transnet_infer.pipeline.rotation import rotation_from_axes
 
@@ -108,12 +113,7 @@ def test_the_estimator_takes_the_table_normal_as_z_when_the_network_is_near_it(m
 
 
 def test_a_plane_farther_than_the_bound_leaves_t(monkeypatch):
-    n = table_normal(10.0, 0.0)
-    depth = plane_depth(n, np.array([0.0, 0.0, 0.8])).astype(np.float32)
-    mask = disc(160, 120, 20)
-    depth[mask] = 0.0
-    rgb = np.random.default_rng(0).integers(0, 255, (H, W, 3), dtype=np.uint8)
-    label = mask.astype(np.int32) * 4
+    _, depth, mask, rgb, label = glass_on_table(10.0, 0.0)
 
     def estimate(within, bound):
         monkeypatch.setattr(support, "MAX_SHIFT_M", bound)
