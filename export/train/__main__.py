@@ -38,6 +38,8 @@ _HELP = {
     "stage2_inputs": "what stage 2 trains on: stage 1's depth and normals, or the ground truth (the paper's Table 6)",
     "stage2_input_norm": "point features as the graph gets them (none) or normalised per instance in the graph",
     "normals_object_weight": "weight of the instance's own pixels in the normal loss (1: every patch pixel alike)",
+    "stage2_oversample": ("times each instance of a category is seen per stage-2 epoch, as JSON, "
+                          'e.g. \'{"tableware": 3}\''),
     "precision": "forward passes of every training: fp32, or bf16 autocast with fp32 master weights",
 }
 
@@ -58,7 +60,7 @@ def _parser() -> argparse.ArgumentParser:
         help_text = f"{_HELP.get(f.name, f.name.replace('_', ' '))} (default {default!r})"
         if f.name in ("train_sets", "test_sets"):
             p.add_argument(flag, type=lambda s: tuple(x for x in s.split(",") if x), default=None, help=help_text)
-        elif f.name == "stage2_net":
+        elif f.name in ("stage2_net", "stage2_oversample"):
             p.add_argument(flag, type=json.loads, default=None, help=help_text)
         elif f.name == "features":
             p.add_argument(flag, choices=tuple(FEATURE_SETS), default=None, help=help_text)

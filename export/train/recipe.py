@@ -115,6 +115,7 @@ class RecipeConfig:
     embedding: str = "pointformer"
     stage2_inputs: str = "estimated"
     stage2_input_norm: str = "none"
+    stage2_oversample: Mapping[str, int] | None = None
     # nets (None: the nets' default widths)
     depth_width: int | None = None
     normals_width: int | None = None
@@ -327,7 +328,7 @@ def _stage2_settings(c: RecipeConfig) -> s2.Stage2Settings:
                              num_points=c.num_points, features=c.features, embedding=c.embedding,
                              net=c.stage2_net, seed=c.seed,
                              checkpoint_every=c.checkpoint_every, init=c.stage2_init, precision=c.precision,
-                             input_norm=c.stage2_input_norm)
+                             input_norm=c.stage2_input_norm, oversample=c.stage2_oversample)
 
 
 def step_stage2(run: Run, budget: Budget, stop: StopFlag, max_steps: int | None = None) -> bool:
@@ -348,7 +349,8 @@ def step_stage2(run: Run, budget: Budget, stop: StopFlag, max_steps: int | None 
     if not complete:
         log("stage2: out of time while precomputing stage-1 outputs; rerun to continue")
         return False
-    dataset = s2.PointCloudDataset(inputs, training_mean_sizes(run), c.num_points, c.seed, c.patch_size)
+    dataset = s2.PointCloudDataset(inputs, training_mean_sizes(run), c.num_points, c.seed, c.patch_size,
+                                   c.stage2_oversample)
     outcome = s2.train_stage2(run.variant("stage2"), dataset, _stage2_settings(c), budget,
                               {**_data_fingerprint(run), "views": c.stage2_views}, _provenance(run),
                               max_steps=max_steps, stop=stop)

@@ -187,7 +187,9 @@ def _sampleable(mask: np.ndarray, depth: np.ndarray, normals: np.ndarray) -> np.
 class PointCloudDataset:
     """Stage-2 samples from precomputed stage-1 outputs, fresh points every epoch.
 
-    Items are the (view, instance) pairs with at least one sampleable pixel.
+    Items are the (view, instance) pairs with at least one sampleable pixel; a category given a
+    repeat count r in ``repeats`` has each of its pairs r times (appended after all the pairs, so
+    every other item keeps its index and its points). Each copy draws its own points.
 
     Parameters
     ----------
@@ -198,15 +200,20 @@ class PointCloudDataset:
     seed : int
         Point sampling seed.
     patch_size : int
+    repeats : mapping category name -> int, optional
+        Oversampling (``check_repeats``); categories not named appear once.
     """
 
     def __init__(self, inputs_dir: str | os.PathLike, mean_sizes: Mapping[str, Sequence[float]], num_points: int,
-                 seed: int, patch_size: int):
+                 seed: int, patch_size: int, repeats: Mapping[str, int] | None = None):
         chunks = sorted(Path(inputs_dir).glob("v*_*"))
         if not chunks:
             raise InputError("inputs_dir", f"{inputs_dir} holds no precomputed stage-1 outputs")
         self.arrays = [{name: np.load(c / f"{name}.npy", mmap_mode="r") for name in _INPUT_FIELDS} for c in chunks]
-        self.items = [(k, j) for k, a in enumerate(self.arrays) for j in np.flatnonzero(a["valid"])]
+        base = [(k, j) for k, a in enumerate(self.arrays) for j in np.flatnonzero(a["valid"])]
+        times = {BY_NAME[name].id: r for name, r in check_repeats(repeats).items()}
+        extra = [(k, j) for k, j in base for _ in range(times.get(int(self.arrays[k]["category_id"][j]), 1) - 1)]
+        self.items = base + extra
         self.mean_sizes = {k: tuple(float(x) for x in v) for k, v in mean_sizes.items()}
         self.num_points = num_points
         self.seed = seed
@@ -245,6 +252,21 @@ class PointCloudDataset:
         return inputs, targets
 
 
+def check_repeats(repeats: Mapping[str, int] | None) -> dict[str, int]:
+    """The oversampling table as a dict: category names of docs/SPEC.md §2.1 -> integers >= 1."""
+    if repeats is None:
+        return {}
+    if not isinstance(repeats, Mapping):
+        raise InputError("oversample", f"must map category names to repeat counts, got {repeats!r}")
+    unknown = sorted(set(repeats) - set(BY_NAME))
+    if unknown:
+        raise InputError("oversample", f"unknown categories {unknown}; known {sorted(BY_NAME)}")
+    bad = {k: v for k, v in repeats.items() if isinstance(v, bool) or not isinstance(v, int) or v < 1}
+    if bad:
+        raise InputError("oversample", f"repeat counts must be integers >= 1, got {bad}")
+    return dict(repeats)
+
+
 # ---------------------------------------------------------------- training
 
 
@@ -275,6 +297,11 @@ class Stage2Settings:
         after stage 1 changed); its net and point features must be this training's.
     precision : {"fp32", "bf16"}
         Arithmetic of the forward passes (``export.train.loop.LoopSpec``).
+    input_norm : str
+        Key of ``INPUT_NORMS``.
+    oversample : mapping category name -> int, optional
+        How many times each instance of a category is seen per epoch (``PointCloudDataset``
+        ``repeats``); None: once each.
     """
 
     epochs: int = 30
@@ -291,8 +318,10 @@ class Stage2Settings:
     init: str | None = None
     precision: str = "fp32"
     input_norm: str = "none"
+    oversample: Mapping[str, int] | None = None
 
     def __post_init__(self):
+        check_repeats(self.oversample)
         if self.features not in FEATURE_SETS:
             raise InputError("features", f"must be one of {sorted(FEATURE_SETS)}, got {self.features!r}")
         if self.input_norm not in INPUT_NORMS:
@@ -305,10 +334,14 @@ class Stage2Settings:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["net"] = dict(self.net or {})
-        # Left out for the Pointformer: the resume fingerprints of the runs begun before there was
-        # a choice stay valid.
+        # Left out at their defaults: the resume fingerprints of the runs begun before there was a
+        # choice stay valid.
         if self.embedding == "pointformer":
             del d["embedding"]
+        if self.oversample is None:
+            del d["oversample"]
+        else:
+            d["oversample"] = dict(self.oversample)
         return d
 
 

@@ -356,6 +356,53 @@ def test_stage2_targets_reconstruct_the_pose(stage2_inputs):
     np.testing.assert_array_equal(ds.sample(1, 0)["points"], ds.sample(1, 0)["points"])
 
 
+def test_oversampling_repeats_a_categorys_instances_with_their_own_points(stage2_inputs):
+    out, sizes, _ = stage2_inputs
+    plain = s2.PointCloudDataset(out, sizes, num_points=40, seed=0, patch_size=P)
+    cats = [CATEGORIES[int(plain.arrays[k]["category_id"][j]) - 1].name for k, j in plain.items]
+    name = cats[0]
+    over = s2.PointCloudDataset(out, sizes, num_points=40, seed=0, patch_size=P, repeats={name: 3})
+    assert len(over) == len(plain) + 2 * cats.count(name)
+    # Every item of the plain set keeps its index and its points; the copies are of that category.
+    assert over.items[: len(plain)] == plain.items
+    np.testing.assert_array_equal(over.sample(1, 1)["points"], plain.sample(1, 1)["points"])
+    copies = over.items[len(plain):]
+    assert {CATEGORIES[int(over.arrays[k]["category_id"][j]) - 1].name for k, j in copies} == {name}
+    first = cats.index(name)
+    assert copies[0] == plain.items[first] and copies[1] == plain.items[first]
+    # A copy is the same instance with other points.
+    a, b = over.sample(1, first)["points"], over.sample(1, len(plain))["points"]
+    assert not np.array_equal(a, b)
+    np.testing.assert_array_equal(over.sample(1, first)["R"], over.sample(1, len(plain))["R"])
+
+
+@pytest.mark.parametrize(("repeats", "match"), [
+    ({"beaker": 2}, "unknown categories"),
+    ({"tableware": 0}, "integers >= 1"),
+    ({"tableware": 1.5}, "integers >= 1"),
+    ({"tableware": True}, "integers >= 1"),
+    ([("tableware", 2)], "must map"),
+])
+def test_bad_oversampling_is_refused_naming_it(repeats, match):
+    with pytest.raises(InputError, match=f"oversample.*{match}"):
+        s2.Stage2Settings(oversample=repeats)
+
+
+def test_the_recipe_passes_oversampling_from_the_command_line_to_stage_2():
+    from export.train.__main__ import _parser
+    from export.train.recipe import _stage2_settings
+
+    args = _parser().parse_args(["stage2", "--stage2-oversample", '{"tableware": 3}'])
+    config = RecipeConfig.from_dict({**RecipeConfig().to_dict(), "stage2_oversample": args.stage2_oversample})
+    assert _stage2_settings(config).oversample == {"tableware": 3}
+    assert _stage2_settings(RecipeConfig()).oversample is None
+
+
+def test_oversampling_enters_the_resume_fingerprint_only_when_set():
+    assert "oversample" not in s2.Stage2Settings().to_dict()
+    assert s2.Stage2Settings(oversample={"tableware": 3}).to_dict()["oversample"] == {"tableware": 3}
+
+
 def test_stage2_overfits_and_resumes_exactly(stage2_inputs, tmp_path):
     out, sizes, _ = stage2_inputs
     ds = s2.PointCloudDataset(out, sizes, num_points=48, seed=0, patch_size=P)
