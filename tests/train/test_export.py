@@ -197,6 +197,29 @@ def test_cli_exports_checkpoints_and_records_provenance(tmp_path):
     _compare(tmp_path / "models" / "stage2.onnx", stage2, _stage2_inputs(3, 64, seed=1))
 
 
+def test_reexport_keeps_the_training_commit_and_writes_rest_weights(exported, tmp_path, monkeypatch):
+    import export.nets.from_onnx
+    import export.to_onnx
+
+    src, _, stage1, stage2 = exported
+    # The weights a folder's graphs rebuild to are tests/train/test_nets_from_onnx.py's subject;
+    # here the re-export is handed the very modules the folder was exported from.
+    monkeypatch.setattr(export.nets.from_onnx, "nets_from_onnx", lambda folder: (stage1, stage2))
+    monkeypatch.setattr(export.to_onnx, "_git_commit", lambda: "b" * 40)
+    first = tmp_path / "m1"
+    assert main(["--from-models", str(src), "--out", str(first), "--rest-weights", '{"bowl": 0.25}']) == 0
+    monkeypatch.setattr(export.to_onnx, "_git_commit", lambda: "c" * 40)
+    assert main(["--from-models", str(first), "--out", str(tmp_path / "m2")]) == 0
+    original = json.loads((src / "manifest.json").read_text())["provenance"]["git_commit"]
+    m1, m2 = (json.loads((tmp_path / d / "manifest.json").read_text()) for d in ("m1", "m2"))
+    # The commit that exported the trained weights survives any number of re-exports.
+    assert m1["provenance"]["trained_export_commit"] == m2["provenance"]["trained_export_commit"] == original
+    assert (m1["provenance"]["git_commit"], m2["provenance"]["git_commit"]) == ("b" * 40, "c" * 40)
+    assert {c["name"]: c["rest_weight"] for c in m1["categories"]}["bowl"] == 0.25
+    assert {c["name"]: c["rest_weight"] for c in m2["categories"]}["bowl"] == 0.5  # not given: the default
+    _compare(tmp_path / "m2" / "stage2.onnx", stage2, _stage2_inputs(2, N, seed=4))
+
+
 def test_cli_refuses_incomplete_mean_sizes(tmp_path, capsys):
     (tmp_path / "sizes.json").write_text(json.dumps({"bottle": [0.1, 0.1, 0.2]}))
     assert main(["--out", str(tmp_path / "models"), "--mean-sizes", str(tmp_path / "sizes.json")]) == 1

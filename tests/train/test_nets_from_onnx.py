@@ -2,18 +2,15 @@
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch", reason="the torch nets need the [export] extra")
 
-import export.to_onnx  # noqa: E402
 from export.nets import STAGE1_OUTPUTS, STAGE2_OUTPUTS, DepthNet, NormalNet, PointformerNet, Stage1Net  # noqa: E402
 from export.nets.from_onnx import _state, nets_from_onnx, stage1_from_onnx  # noqa: E402
 from export.nets.point_inputs import FEATURE_SETS, NORMALIZED_DIM, MaskedStage2  # noqa: E402
-from export.to_onnx import export_models, main  # noqa: E402
+from export.to_onnx import export_models  # noqa: E402
 from transnet_infer.categories import CATEGORIES  # noqa: E402
 from transnet_infer.models import ModelSet, default_model_dir  # noqa: E402
 
@@ -88,33 +85,3 @@ def test_a_masked_normalised_stage2_is_rebuilt_as_exported(tmp_path):
     for a, b in zip(rebuilt1.state_dict().values(), stage1_from_onnx(folder).state_dict().values(), strict=True):
         assert torch.equal(a, b)
 
-
-def test_reexport_keeps_the_weights_and_the_training_commit(tmp_path, monkeypatch):
-    torch.manual_seed(3)
-    stage1, stage2 = Stage1Net(DepthNet(), NormalNet()).eval(), PointformerNet().eval()
-    with torch.no_grad():  # as after training: no two norms alike (the exporter shares equal constants)
-        for param in [*stage2.parameters(), *stage1.parameters()]:
-            param.add_(0.01 * torch.randn_like(param))
-    monkeypatch.setattr(export.to_onnx, "_git_commit", lambda: "a" * 40)
-    export_models(tmp_path / "m0", stage1, stage2, patch_size=32, num_points=64,
-                  mean_sizes={c.name: [0.1, 0.1, 0.1] for c in CATEGORIES},
-                  provenance={"trained": True, "data_seed": 0, "data": "random", "command": "test"}, run_dir=tmp_path)
-    monkeypatch.setattr(export.to_onnx, "_git_commit", lambda: "b" * 40)
-    assert main(["--from-models", str(tmp_path / "m0"), "--out", str(tmp_path / "m1"),
-                 "--rest-weights", '{"bowl": 0.25}']) == 0
-    assert main(["--from-models", str(tmp_path / "m1"), "--out", str(tmp_path / "m2")]) == 0
-    m1, m2 = (json.loads((tmp_path / d / "manifest.json").read_text()) for d in ("m1", "m2"))
-    # The commit that exported the trained weights survives any number of re-exports.
-    assert m1["provenance"]["trained_export_commit"] == m2["provenance"]["trained_export_commit"] == "a" * 40
-    assert m2["provenance"]["git_commit"] == "b" * 40
-    assert {c["name"]: c["rest_weight"] for c in m1["categories"]}["bowl"] == 0.25
-    assert {c["name"]: c["rest_weight"] for c in m2["categories"]}["bowl"] == 0.5  # not given: the default
-    rng = np.random.default_rng(5)
-    feeds = {"points": rng.random((2, 40, 10), dtype=np.float32),
-             "xyz": (0.05 * rng.standard_normal((2, 40, 3))).astype(np.float32),
-             "category": np.eye(6, dtype=np.float32)[[1, 4]]}
-    with torch.no_grad():
-        want = stage2(*(torch.from_numpy(feeds[k]) for k in ("points", "xyz", "category")))
-    got = ModelSet(tmp_path / "m2", threads=1).run("stage2", feeds, 40)
-    for name, out in zip(STAGE2_OUTPUTS, want, strict=True):
-        np.testing.assert_allclose(got[name], out.numpy(), rtol=1e-4, atol=1e-5, err_msg=name)
