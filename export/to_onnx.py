@@ -505,7 +505,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         manifest = export_models(
             args.out, stage1, stage2, patch_size=args.patch_size, num_points=args.num_points,
             mean_sizes=mean_sizes, provenance=provenance, run_dir=args.run_dir, x_axes=args.x_axes,
-        rest_weights=args.rest_weights,
+            rest_weights=args.rest_weights,
         )
     except TransNetError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -75,9 +75,9 @@ class Estimator:
         Degrees. An instance whose estimated z is within this angle of the normal of the plane
         it stands on (fitted to the raw depth around its mask: the table, which the sensor sees
         where it cannot see glass) takes that normal as its z; x is made orthogonal to it, and t
-        moves half way along its ray to where the box would stand on the plane. Default 30; None
-        or 0 turns it off (objects that are not upright on a surface, e.g. held in a hand).
-        docs/SPEC.md §2.7.
+        moves along its ray toward where the box would stand on the plane, by the category's
+        ``rest_weight`` of the way (the manifest's). Default 30; None or 0 turns it off (objects
+        that are not upright on a surface, e.g. held in a hand). docs/SPEC.md §2.7.
     backend : {"onnxruntime", "openvino"}
         What runs the graphs. "openvino" needs the optional extra (``pip install
         'transnet-infer[openvino]'``; MissingDependencyError otherwise) and is imported only then.
