@@ -1,7 +1,7 @@
 """The 3D-GCN stage-2 embedding (export/nets/gcn.py): k-NN, graph convolution, graph max pooling
 and the whole embedding against float64 brute-force references; its invariances; ONNX parity
-with dynamic B and N; the stage-2 training with ``embedding="gcn"`` and the recipe's
-``--embedding gcn``."""
+with dynamic B and N; the stage-2 training with ``embedding="gcn"``. The recipe's ``--embedding
+gcn`` is tested with the other variants in tests/train/test_train.py."""
 
 from __future__ import annotations
 
@@ -324,7 +324,7 @@ def exported(tmp_path_factory):
     for name, (net, n) in nets.items():
         folder = tmp_path_factory.mktemp(name) / "models"
         export_models(folder, _stage1(), net, patch_size=32, num_points=n, mean_sizes=MEAN_SIZES,
-                      provenance=PROVENANCE)
+                      provenance={**PROVENANCE, "stage2_embedding": "gcn"})
         out[name] = (folder / "stage2.onnx", net)
     return out
 
@@ -369,12 +369,10 @@ def test_onnx_graph_is_matmul_topk_gather(exported):
     assert not {"Loop", "Scan", "If", "NonZero", "ScatterND", "ScatterElements", "RandomUniform"} & set(ops)
 
 
-def test_the_runtime_runs_a_gcn_folder_unchanged(tmp_path):
+def test_the_runtime_runs_a_gcn_folder_unchanged(exported):
     from transnet_infer.estimator import Estimator
 
-    folder = tmp_path / "models"
-    export_models(folder, _stage1(), _narrow(seed=9), patch_size=32, num_points=48, mean_sizes=MEAN_SIZES,
-                  provenance={**PROVENANCE, "stage2_embedding": "gcn"})
+    folder = exported["narrow"][0].parent
     rng = np.random.default_rng(9)
     rgb = rng.integers(0, 256, size=(60, 80, 3), dtype=np.uint8)
     depth = (0.8 + 0.01 * rng.standard_normal((60, 80))).astype(np.float32)
@@ -466,59 +464,6 @@ def test_gcn_settings_build_the_variants():
     assert s2.variant_suffix("depth_only", "estimated", "gcn") == "_gcn_depth_only"
     assert s2.variant_suffix("no_normals", "ground_truth", "gcn") == "_gcn_no_normals_gt"
     assert s2.variant_suffix("full", "estimated") == "" and s2.variant_suffix("full", "ground_truth") == "_gt"
-
-
-TINY_POINTFORMER = {"dim": 16, "blocks": 1, "heads": 2, "ffn_mult": 2, "global_dim": 16, "decoder_dim": 16}
-# As tests/train/test_train.py's tiny set (96 x 72, 2 spp): every category among its training instances.
-SYNTH_ARGS = ["--split", "both", "--scenes", "6", "--test-scenes", "1", "--frames", "2", "--seed", "3",
-              "--width", "96", "--height", "72", "--spp", "2", "--workers", "1", "--train-instances", "1",
-              "--test-instances", "1", "--no-progress"]
-
-
-def test_recipe_embedding_gcn_trains_resumes_exports_and_evaluates_in_its_own_folders(tmp_path):
-    pytest.importorskip("mitsuba", reason="needs the 'synth' extra: pip install '.[synth]'")
-    from export.synth.__main__ import main as synth_main
-    from export.train.__main__ import EXIT_STOPPED
-    from export.train.__main__ import main as train_main
-    from export.train.loop import read_log
-
-    torch.set_num_threads(1)
-    root, run = tmp_path / "synth", tmp_path / "run"
-    assert synth_main(["--out", str(root), *SYNTH_ARGS]) == 0
-    common = ["--run-dir", str(run), "--data-root", str(root), "--threads", "1", "--patch-size", "32",
-              "--min-mask-px", "8", "--depth-width", "4", "--normals-width", "4", "--num-points", "32",
-              "--depth-epochs", "1", "--normals-epochs", "1", "--stage2-epochs", "2", "--depth-batch", "4",
-              "--normals-batch", "4", "--stage2-batch", "4", "--stage2-views", "1"]
-    assert train_main(["data", *common]) == 0
-    assert train_main(["stage1", "--run-dir", str(run)]) == 0
-    gcn = ["--embedding", "gcn", "--stage2-net", json.dumps(NARROW)]
-    assert train_main(["stage2", "--run-dir", str(run), *gcn, "--max-steps", "2"]) == EXIT_STOPPED
-    assert (run / "stage2_gcn" / "state.pt").exists() and not (run / "stage2").exists()
-    assert train_main(["all", "--run-dir", str(run)]) == 0  # the stored settings: resumes, exports, evaluates
-    log = read_log(run / "stage2_gcn" / "log.jsonl")
-    assert [r["step"] for r in log] == list(range(1, len(log) + 1)) and len(log) > 2
-    manifest = json.loads((run / "models_gcn" / "manifest.json").read_text())
-    assert manifest["provenance"]["stage2_embedding"] == "gcn"
-    assert manifest["provenance"]["training"]["stage2"]["embedding"] == "gcn"
-    assert set(json.loads((run / "eval_gcn" / "metrics.json").read_text())["mean"]) >= {"3D25", "5deg5cm"}
-    assert not (run / "models").exists() and not (run / "report").exists()
-    # The GPV-Pose-style baseline: the 3D-GCN on the back-projected completed depth.
-    assert train_main(["all", "--run-dir", str(run), "--features", "depth_only"]) == 0
-    baseline = json.loads((run / "models_gcn_depth_only" / "manifest.json").read_text())["provenance"]
-    assert baseline["stage2_embedding"] == "gcn"
-    assert baseline["active_point_features"] == list(s2.FEATURE_SETS["depth_only"])
-    assert (run / "eval_gcn_depth_only" / "metrics.json").exists()
-    # The Pointformer's full run reports them beside TransNet: Table 1's baseline, Table 2's rows present.
-    assert train_main(["all", "--run-dir", str(run), "--features", "no_normals"]) == 0
-    assert train_main(["all", "--run-dir", str(run), "--features", "full", "--embedding", "pointformer",
-                       "--stage2-net", json.dumps(TINY_POINTFORMER)]) == 0
-    report = json.loads((run / "report" / "report.json").read_text())
-    assert {"gcn-depth_only:EST/EST", "gcn-no_normals:EST/EST"} <= set(report["poses"])
-    assert report["models"]["gcn-no_normals"] == "models_gcn_no_normals"
-    tables = (run / "report" / "tables.md").read_text()
-    table1, table2 = (tables.split(f"Table {i}:")[1].split(f"Table {i + 1}:")[0] for i in (1, 2))
-    assert "GPV-Pose-style baseline (3D-GCN, depth only)" in table1 and "Pointformer" not in table1
-    assert "3D-GCN, estimated depth" in table2 and "Pointformer," not in table2 and "ground-truth depth" not in table2
 
 
 def test_report_configurations_of_the_gcn_folders():

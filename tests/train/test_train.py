@@ -44,6 +44,8 @@ from transnet_infer.pipeline.crop import box_from_mask, crop_instance  # noqa: E
 
 P = 32
 TINY_STAGE2 = {"dim": 32, "blocks": 1, "heads": 2, "ffn_mult": 2, "global_dim": 32, "decoder_dim": 32}
+GCN_NARROW = {"widths": [[8, 8], [16, 16], [24]], "neighbours": 4, "supports": 3, "pool_neighbours": 2,
+              "pool_stride": 2, "decoder_dim": 16}
 SYNTH_ARGS = ["--split", "both", "--scenes", "6", "--test-scenes", "1", "--frames", "2", "--seed", "3",
               "--width", "96", "--height", "72", "--spp", "2", "--workers", "1", "--train-instances", "1",
               "--test-instances", "1", "--no-progress"]
@@ -464,7 +466,7 @@ def test_feature_mask_zeroes_inactive_features_in_the_module():
 # ---------------------------------------------------------------- the recipe
 
 
-def test_recipe_all_steps_on_the_tiny_set(tiny, tmp_path):
+def test_recipe_all_steps_and_variants_on_the_tiny_set(tiny, tmp_path):
     root, _ = tiny
     run = tmp_path / "run"
     common = ["--run-dir", str(run), "--data-root", str(root), "--threads", "1", "--patch-size", str(P),
@@ -500,10 +502,27 @@ def test_recipe_all_steps_on_the_tiny_set(tiny, tmp_path):
     gt_manifest = json.loads((run / "models_gt" / "manifest.json").read_text())
     assert gt_manifest["provenance"]["stage2_inputs"] == "ground_truth"
     assert (run / "eval_gt" / "metrics.json").exists() and not (run / "report").exists()
-    assert train_main(["all", "--run-dir", str(run), "--stage2-inputs", "estimated"]) == 0
+    # The 3D-GCN embedding (the GPV-Pose-style baseline on depth alone, and Table 2's row): its own
+    # folders; a stopped stage 2 resumes from the stored settings.
+    gcn = ["--embedding", "gcn", "--stage2-net", json.dumps(GCN_NARROW), "--stage2-inputs", "estimated"]
+    assert train_main(["stage2", "--run-dir", str(run), "--features", "depth_only", *gcn, "--max-steps", "2"]) == \
+        EXIT_STOPPED
+    assert (run / "stage2_gcn_depth_only" / "state.pt").exists() and not (run / "stage2").exists()
+    assert train_main(["all", "--run-dir", str(run)]) == 0
+    log = read_log(run / "stage2_gcn_depth_only" / "log.jsonl")
+    assert [r["step"] for r in log] == list(range(1, len(log) + 1)) and len(log) > 2
+    baseline = json.loads((run / "models_gcn_depth_only" / "manifest.json").read_text())["provenance"]
+    assert baseline["stage2_embedding"] == "gcn" and baseline["training"]["stage2"]["embedding"] == "gcn"
+    assert baseline["active_point_features"] == list(s2.FEATURE_SETS["depth_only"])
+    assert (run / "eval_gcn_depth_only" / "metrics.json").exists()
+    assert train_main(["all", "--run-dir", str(run), "--features", "no_normals"]) == 0
+    assert not (run / "models").exists() and not (run / "report").exists()
+    assert train_main(["all", "--run-dir", str(run), "--features", "full", "--embedding", "pointformer",
+                       "--stage2-net", json.dumps(TINY_STAGE2)]) == 0
     report = json.loads((run / "report" / "report.json").read_text())
     assert set(report["poses"]) == {"full:EST/EST", "full:GT/GT", "full:GT/EST", "full:EST/GT", "no_normals:EST/EST",
-                                    "full-gt:GT/GT"}
+                                    "full-gt:GT/GT", "gcn-depth_only:EST/EST", "gcn-no_normals:EST/EST"}
+    assert report["models"]["gcn-no_normals"] == "models_gcn_no_normals"
     # The report's TransNet row and the eval step agree: two paths over the same frames.
     full_eval = json.loads((run / "eval" / "metrics.json").read_text())
     assert report["poses"]["full:EST/EST"]["mean"] == pytest.approx(full_eval["mean"], nan_ok=True)
@@ -511,7 +530,11 @@ def test_recipe_all_steps_on_the_tiny_set(tiny, tmp_path):
     pixels = report["pixels"]
     assert pixels["depth_raw"]["n_pixels"] == pixels["depth_completed"]["n_pixels"] > 0
     tables = (run / "report" / "tables.md").read_text()
-    assert "Table 3" in tables and "Table 6" in tables and "Table 1" not in tables  # no depth-only models
+    assert "Table 3" in tables and "Table 6" in tables
+    table1, table2 = (tables.split(f"Table {i}:")[1].split(f"Table {i + 1}:")[0] for i in (1, 2))
+    assert "GPV-Pose-style baseline (3D-GCN, depth only)" in table1 and "Pointformer" not in table1
+    assert "3D-GCN, estimated depth" in table2 and "Pointformer, estimated depth" in table2
+    assert "ground-truth depth" not in table2  # no stage 2 without normals trained on ground truth
     assert "Per axis: TransNet EST/EST" in tables and "Per axis: TransNet GT/GT" in tables
     assert "GT/GT, trained on GT" in tables and "Per axis: TransNet GT/GT, stage 2 trained on GT" in tables
     axes = report["axes"]["full:EST/EST"]
