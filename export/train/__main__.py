@@ -40,6 +40,8 @@ _HELP = {
     "normals_object_weight": "weight of the instance's own pixels in the normal loss (1: every patch pixel alike)",
     "stage2_oversample": ("times each instance of a category is seen per stage-2 epoch, as JSON, "
                           'e.g. \'{"tableware": 3}\''),
+    "val_objects": ("training shapes per category held out as the validation split; stage 2 keeps the "
+                    "checkpoint that scores best on it (0: no split, the last step's weights)"),
     "precision": "forward passes of every training: fp32, or bf16 autocast with fp32 master weights",
 }
 

@@ -337,6 +337,7 @@ def run_loop(
     *,
     max_steps: int | None = None,
     stop: StopFlag | None = None,
+    on_checkpoint: Callable[[int], None] | None = None,
 ) -> LoopOutcome:
     """Train, resuming from ``<out_dir>/state.pt`` when it exists, until done or out of time.
 
@@ -359,6 +360,12 @@ def run_loop(
         Stop (with a checkpoint) after this many steps in this call.
     stop : StopFlag, optional
         Set by a signal: stop after the current step, with a checkpoint.
+    on_checkpoint : callable (step) -> None, optional
+        Called with the model holding the weights of a saved state at the regular checkpoint
+        steps (multiples of ``checkpoint_every``, epoch ends, and step 0), not at an early stop's:
+        a run stopped and resumed calls it at the same steps as one that never stopped. A kill
+        can cut a call short; the resumed start calls it again for that step, so it must be
+        idempotent.
 
     Returns
     -------
@@ -403,8 +410,18 @@ def run_loop(
         )
         return time.perf_counter() - t
 
+    def checkpoint() -> float:
+        # Timed with the hook: the budget must leave room for both.
+        t = time.perf_counter()
+        save()
+        if on_checkpoint is not None:
+            on_checkpoint(step)
+        return time.perf_counter() - t
+
     t_start = time.perf_counter()
     save_seconds, step_seconds, ran = 1.0, 0.0, 0
+    if on_checkpoint is not None and (step % spec.checkpoint_every == 0 or step % per_epoch == 0):
+        on_checkpoint(step)
     try:
         while step < total:
             if max_steps is not None and ran >= max_steps:
@@ -432,7 +449,7 @@ def run_loop(
             log.append({"step": step, "epoch": epoch, "loss": float(loss.detach()), "lr": lr, "seconds": dt,
                         **{k: float(v.detach()) for k, v in terms.items()}})
             if step % spec.checkpoint_every == 0 or step % per_epoch == 0:
-                save_seconds = max(save_seconds, save())
+                save_seconds = max(save_seconds, checkpoint())
         if ran and step % spec.checkpoint_every and step % per_epoch:
             save()
     finally:

@@ -43,6 +43,7 @@ from export.train import stage2 as s2
 from export.train.augment import AugmentConfig
 from export.train.data import (
     CacheSettings,
+    InstanceWindow,
     NormConstants,
     PatchDataset,
     PatchGeometry,
@@ -61,6 +62,7 @@ from export.train.loop import (
     resume_records,
 )
 from export.train.report import step_report
+from export.train.validation import VAL_SEED, choose_val_objects
 from transnet_infer.categories import CATEGORIES
 from transnet_infer.errors import DatasetError, InputError
 from transnet_infer.io import ClearPoseDataset, category_mean_sizes
@@ -116,6 +118,7 @@ class RecipeConfig:
     stage2_inputs: str = "estimated"
     stage2_input_norm: str = "none"
     stage2_oversample: Mapping[str, int] | None = None
+    val_objects: int = 0
     # nets (None: the nets' default widths)
     depth_width: int | None = None
     normals_width: int | None = None
@@ -222,14 +225,33 @@ def _data_seed(run: Run) -> int | None:
 
 def _data_fingerprint(run: Run) -> dict[str, Any]:
     index = load_index(run.dir / "cache" / "train")
-    return {"root": index.root, "sets": list(index.split.sets), "instances": index.instances,
-            "cache": index.settings.to_dict()}
+    out = {"root": index.root, "sets": list(index.split.sets), "instances": index.instances,
+           "cache": index.settings.to_dict()}
+    if run.config.val_objects:  # left out at 0: runs begun before the split existed resume
+        out["val_objects"] = run.config.val_objects
+    return out
+
+
+def val_objects(run: Run) -> frozenset[int]:
+    """The object ids held out as the validation split (``RecipeConfig.val_objects`` per category)."""
+    if not run.config.val_objects:
+        return frozenset()
+    categories = {w.object_id: w.category for w in load_windows(run.dir / "cache" / "train")}
+    return choose_val_objects(categories, run.config.val_objects)
+
+
+def training_windows(run: Run) -> list[InstanceWindow]:
+    """The cached training instances less the validation split's."""
+    held_out = val_objects(run)
+    return [w for w in load_windows(run.dir / "cache" / "train") if w.object_id not in held_out]
 
 
 def training_mean_sizes(run: Run) -> dict[str, list[float]]:
-    """Category mean sizes over the meshes of the training instances only (the size prior)."""
+    """Category mean sizes over the meshes of the training instances only (the size prior): the
+    validation split's shapes are left out."""
     index = load_index(run.dir / "cache" / "train")
-    sizes = category_mean_sizes(run.data_root, object_ids=index.object_ids)
+    held_out = val_objects(run)
+    sizes = category_mean_sizes(run.data_root, object_ids=[i for i in index.object_ids if i not in held_out])
     missing = [c.name for c in CATEGORIES if c.name not in sizes]
     if missing:
         raise DatasetError(run.dir / "cache" / "train", f"no training instance of categories {missing}: "
@@ -302,8 +324,7 @@ def step_stage1(run: Run, budget: Budget, stop: StopFlag, max_steps: int | None 
     core each); the freeze waits until both are done.
     """
     c = run.config
-    windows = load_windows(run.dir / "cache" / "train")
-    dataset = PatchDataset(windows, _geometry(c), _augment(c), c.seed)
+    dataset = PatchDataset(training_windows(run), _geometry(c), _augment(c), c.seed)
     fingerprint = _data_fingerprint(run)
     for net in nets or s1.NETS:
         settings = _stage1_settings(c, net)
@@ -328,7 +349,8 @@ def _stage2_settings(c: RecipeConfig) -> s2.Stage2Settings:
                              num_points=c.num_points, features=c.features, embedding=c.embedding,
                              net=c.stage2_net, seed=c.seed,
                              checkpoint_every=c.checkpoint_every, init=c.stage2_init, precision=c.precision,
-                             input_norm=c.stage2_input_norm, oversample=c.stage2_oversample)
+                             input_norm=c.stage2_input_norm, oversample=c.stage2_oversample,
+                             val_objects=c.val_objects)
 
 
 def step_stage2(run: Run, budget: Budget, stop: StopFlag, max_steps: int | None = None) -> bool:
@@ -349,11 +371,16 @@ def step_stage2(run: Run, budget: Budget, stop: StopFlag, max_steps: int | None 
     if not complete:
         log("stage2: out of time while precomputing stage-1 outputs; rerun to continue")
         return False
-    dataset = s2.PointCloudDataset(inputs, training_mean_sizes(run), c.num_points, c.seed, c.patch_size,
-                                   c.stage2_oversample)
+    held_out = val_objects(run)
+    sizes = training_mean_sizes(run)
+    dataset = s2.PointCloudDataset(inputs, sizes, c.num_points, c.seed, c.patch_size, c.stage2_oversample,
+                                   objects=(held_out, True) if held_out else None)
+    # The validation draw is fixed (VAL_SEED), not the training seed's: seeds are compared on it.
+    validation = s2.PointCloudDataset(inputs, sizes, c.num_points, VAL_SEED, c.patch_size,
+                                      objects=(held_out, False)) if held_out else None
     outcome = s2.train_stage2(run.variant("stage2"), dataset, _stage2_settings(c), budget,
                               {**_data_fingerprint(run), "views": c.stage2_views}, _provenance(run),
-                              max_steps=max_steps, stop=stop)
+                              max_steps=max_steps, stop=stop, validation=validation)
     log(f"stage2 ({c.features}): step {outcome.step}/{outcome.total_steps} ({outcome.steps_run} this call, "
          f"{outcome.seconds:.0f} s)")
     return outcome.finished

@@ -21,9 +21,10 @@ the graph's inputs and outputs are the same for all.
 from __future__ import annotations
 
 import functools
+import json
 import os
 import shutil
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -47,15 +48,19 @@ from export.train.loop import (
     Budget,
     LoopOutcome,
     LoopSpec,
+    LossLog,
     StopFlag,
+    atomic_torch_save,
     atomic_write_json,
     read_json,
+    read_log,
     run_loop,
     warmup_cosine,
 )
 from export.train.stage1 import predict_stage1
+from export.train.validation import validate
 from transnet_infer.categories import BY_NAME, CATEGORIES
-from transnet_infer.errors import InputError
+from transnet_infer.errors import InputError, ModelError
 from transnet_infer.pipeline.crop import CropBox
 from transnet_infer.pipeline.points import point_cloud, sample_indices, translation_prior
 
@@ -202,15 +207,25 @@ class PointCloudDataset:
     patch_size : int
     repeats : mapping category name -> int, optional
         Oversampling (``check_repeats``); categories not named appear once.
+    objects : (collection of int, bool), optional
+        (ids, held_out): with held_out False only the instances of those object ids are items,
+        with True all but them (the validation split: ``export.train.validation``).
     """
 
     def __init__(self, inputs_dir: str | os.PathLike, mean_sizes: Mapping[str, Sequence[float]], num_points: int,
-                 seed: int, patch_size: int, repeats: Mapping[str, int] | None = None):
+                 seed: int, patch_size: int, repeats: Mapping[str, int] | None = None,
+                 objects: tuple[Collection[int], bool] | None = None):
         chunks = sorted(Path(inputs_dir).glob("v*_*"))
         if not chunks:
             raise InputError("inputs_dir", f"{inputs_dir} holds no precomputed stage-1 outputs")
         self.arrays = [{name: np.load(c / f"{name}.npy", mmap_mode="r") for name in _INPUT_FIELDS} for c in chunks]
-        base = [(k, j) for k, a in enumerate(self.arrays) for j in np.flatnonzero(a["valid"])]
+        keep = [np.asarray(a["valid"], bool) for a in self.arrays]
+        if objects is not None:
+            ids, held_out = np.array(sorted(objects[0]), np.int64), objects[1]
+            keep = [k & (np.isin(a["object_id"], ids) != held_out) for k, a in zip(keep, self.arrays, strict=True)]
+        base = [(k, j) for k, ok in enumerate(keep) for j in np.flatnonzero(ok)]
+        if not base:
+            raise InputError("objects", f"no instance of {inputs_dir} is among the items asked for")
         times = {BY_NAME[name].id: r for name, r in check_repeats(repeats).items()}
         extra = [(k, j) for k, j in base for _ in range(times.get(int(self.arrays[k]["category_id"][j]), 1) - 1)]
         self.items = base + extra
@@ -221,6 +236,10 @@ class PointCloudDataset:
 
     def __len__(self) -> int:
         return len(self.items)
+
+    def object_ids(self) -> set[int]:
+        """The object ids of the items."""
+        return {int(self.arrays[k]["object_id"][j]) for k, j in self.items}
 
     def sample(self, epoch: int, item: int) -> dict[str, np.ndarray]:
         """Points, centred xyz, prior t0 and the pose fields of one item in one epoch."""
@@ -240,7 +259,10 @@ class PointCloudDataset:
 
     def batch(self, epoch: int, items: Sequence[int]) -> tuple[tuple[torch.Tensor, ...], Targets]:
         """((points, xyz, one-hot), targets) of a batch."""
-        s = [self.sample(epoch, int(i)) for i in items]
+        return self.collate([self.sample(epoch, int(i)) for i in items])
+
+    def collate(self, s: Sequence[Mapping[str, Any]]) -> tuple[tuple[torch.Tensor, ...], Targets]:
+        """((points, xyz, one-hot), targets) of samples drawn by ``sample``."""
         cat = np.array([x["category_id"] for x in s])
         onehot = np.zeros((len(s), len(CATEGORIES)), np.float32)
         onehot[np.arange(len(s)), cat - 1] = 1.0
@@ -302,6 +324,10 @@ class Stage2Settings:
     oversample : mapping category name -> int, optional
         How many times each instance of a category is seen per epoch (``PointCloudDataset``
         ``repeats``); None: once each.
+    val_objects : int
+        Shapes per category held out as the validation split (``export.train.validation``);
+        with 0 (no split) ``stage2.pt`` holds the last step's weights, else the weights of the
+        checkpoint that scored best on it.
     """
 
     epochs: int = 30
@@ -319,9 +345,12 @@ class Stage2Settings:
     precision: str = "fp32"
     input_norm: str = "none"
     oversample: Mapping[str, int] | None = None
+    val_objects: int = 0
 
     def __post_init__(self):
         check_repeats(self.oversample)
+        if isinstance(self.val_objects, bool) or not isinstance(self.val_objects, int) or self.val_objects < 0:
+            raise InputError("val_objects", f"must be an integer >= 0, got {self.val_objects!r}")
         if self.features not in FEATURE_SETS:
             raise InputError("features", f"must be one of {sorted(FEATURE_SETS)}, got {self.features!r}")
         if self.input_norm not in INPUT_NORMS:
@@ -342,6 +371,8 @@ class Stage2Settings:
             del d["oversample"]
         else:
             d["oversample"] = dict(self.oversample)
+        if not self.val_objects:
+            del d["val_objects"]
         return d
 
 
@@ -380,12 +411,19 @@ def stage2_step_loss(model: nn.Module, batch):
 def train_stage2(
     out_dir: str | os.PathLike, dataset: PointCloudDataset, settings: Stage2Settings, budget: Budget,
     data_fingerprint: Mapping[str, Any], provenance: Mapping[str, Any], *, max_steps: int | None = None,
-    stop: StopFlag | None = None,
+    stop: StopFlag | None = None, validation: PointCloudDataset | None = None,
 ) -> LoopOutcome:
     """Train (or resume) stage 2 in ``out_dir``; writes ``stage2.pt`` (``save_checkpoint`` of the
     inner stage-2 net, provenance with ``embedding``, ``active_features``, ``input_norm`` and
-    ``mean_sizes``) and ``done.json`` when finished."""
+    ``mean_sizes``) and ``done.json`` when finished.
+
+    With a ``validation`` dataset (required when ``settings.val_objects`` > 0, refused otherwise)
+    every checkpoint is scored on it (``validation.validate``, one line per step in
+    ``val.jsonl``), the best one's weights are kept in ``best.pt``, and ``stage2.pt`` holds them,
+    its provenance the scores (``validation``); ``last.pt`` holds the last step's weights."""
     out_dir = Path(out_dir)
+    if (validation is None) != (settings.val_objects == 0):
+        raise InputError("validation", f"val_objects {settings.val_objects} needs a validation dataset, and only then")
     if (out_dir / DONE_FILE).exists():
         done = read_json(out_dir / DONE_FILE)
         return LoopOutcome(True, done["step"], done["step"], 0.0, 0)
@@ -398,17 +436,87 @@ def train_stage2(
     optimizer = torch.optim.AdamW(model.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
     schedule = functools.partial(warmup_cosine, total=total, warmup=max(1, round(settings.warmup * total)))
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
+    keeper = None if validation is None else BestCheckpoint(out_dir, model, validation)
     outcome = run_loop(out_dir, model, optimizer, scheduler, len(dataset), dataset.batch, stage2_step_loss, spec,
-                       budget, max_steps=max_steps, stop=stop)
+                       budget, max_steps=max_steps, stop=stop,
+                       on_checkpoint=None if keeper is None else keeper.checkpoint)
     if outcome.finished:
-        path = out_dir / CHECKPOINT_FILE
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        save_checkpoint(tmp, model.net, "stage2", {
+        record = {
             **provenance, "embedding": model.net.embedding, "active_features": list(model.active),
             "input_norm": model.input_norm,
             "mean_sizes": dataset.mean_sizes,
             "num_points": settings.num_points, "settings": settings.to_dict(),
-        })
-        os.replace(tmp, path)
+        }
+        if keeper is not None:
+            # The last step's weights stay at hand (last.pt) beside the chosen ones.
+            _save_stage2(model.net, out_dir / LAST_FILE, {**record, "validation": keeper.summary(last=True)})
+            model.net.load_state_dict(keeper.best_state())
+            record["validation"] = keeper.summary()
+        _save_stage2(model.net, out_dir / CHECKPOINT_FILE, record)
         atomic_write_json(out_dir / DONE_FILE, {"step": outcome.step, "settings": settings.to_dict()})
     return outcome
+
+
+def _save_stage2(net: nn.Module, path: Path, provenance: Mapping[str, Any]) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    save_checkpoint(tmp, net, "stage2", provenance)
+    os.replace(tmp, path)
+
+
+VAL_LOG = "val.jsonl"
+BEST_FILE = "best.pt"
+LAST_FILE = "last.pt"
+
+
+class BestCheckpoint:
+    """``run_loop``'s checkpoint hook: scores the model on the validation items and keeps the
+    weights of the best-scoring step (the earliest among equals) in ``best.pt``.
+
+    Idempotent per step, as the hook must be: a step already in ``val.jsonl`` is not scored
+    again, and the log is cut back to the resumed step on the first call.
+    """
+
+    def __init__(self, out_dir: Path, model: MaskedStage2, dataset: PointCloudDataset,
+                 score: Callable[[nn.Module, PointCloudDataset], Any] = validate):
+        self.out_dir, self.model, self.dataset = Path(out_dir), model, dataset
+        self.score = score
+        self.log: LossLog | None = None
+        self.records: list[dict[str, Any]] = []
+
+    def checkpoint(self, step: int) -> None:
+        if self.log is None:
+            self.log = LossLog(self.out_dir / VAL_LOG, step)
+            self.log.close()
+            self.records = read_log(self.out_dir / VAL_LOG)
+        if any(r["step"] == step for r in self.records):
+            return
+        result = self.score(self.model, self.dataset)
+        best = self.best()
+        record = {"step": step, **result.to_dict()}
+        if best is None or record["score"] > best["score"]:
+            atomic_torch_save({"step": step, "model": self.model.net.state_dict()}, self.out_dir / BEST_FILE)
+        with open(self.out_dir / VAL_LOG, "a") as f:
+            f.write(json.dumps(record, sort_keys=True) + "\n")
+        self.records.append(record)
+
+    def best(self) -> dict[str, Any] | None:
+        """The best record so far (the earliest of equal scores), or None."""
+        return max(self.records, key=lambda r: (r["score"], -r["step"]), default=None)
+
+    def best_state(self) -> dict[str, torch.Tensor]:
+        saved = torch.load(self.out_dir / BEST_FILE, map_location="cpu", weights_only=True)
+        want = self.best()
+        if want is None or saved["step"] != want["step"]:
+            raise ModelError(self.out_dir / BEST_FILE, f"holds step {saved['step']}, {VAL_LOG} chose "
+                                                       f"{None if want is None else want['step']}")
+        return saved["model"]
+
+    def summary(self, last: bool = False) -> dict[str, Any]:
+        """What the provenance of ``stage2.pt`` (or, with ``last``, of ``last.pt``) records of the
+        choice: the step its weights are from, its scores, and the best and last steps'."""
+        best, final = self.best(), self.records[-1]
+        own = final if last else best
+        return {"step": own["step"], "score": own["score"], "per_category": own["per_category"],
+                "selected_step": best["step"], "selected_score": best["score"],
+                "last_step": final["step"], "last_score": final["score"],
+                "objects": sorted(int(i) for i in self.dataset.object_ids())}
