@@ -1,4 +1,4 @@
-"""``python -m export.train {data,stage1,stage2,export,eval,all} --run-dir DIR [settings]``.
+"""``python -m export.train {data,stage1,stage2,export,validate,eval,report,all} --run-dir DIR [settings]``.
 
 Settings given once are stored in ``DIR/config.json`` and reused by later invocations; give one
 again only to change it (a training already begun refuses changed settings). Exit status: 0 when

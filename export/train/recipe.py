@@ -1,4 +1,4 @@
-"""The one-command recipe: data -> stage 1 (depth, normals) -> stage 2 -> export -> eval.
+"""The one-command recipe: data -> stage 1 (depth, normals) -> stage 2 -> export -> validate -> eval.
 
 Every step reads and writes only inside the run folder (plus the dataset root), is resumable,
 and stops cleanly when its ``Budget`` runs out; ``run_step("all", ...)`` chains them under one
@@ -13,6 +13,7 @@ budget. Layout of a run folder (docs/TRAINING.md)::
     stage2_inputs_gt/        their ground-truth depth and normals (--stage2-inputs ground_truth)
     stage2<suffix>/          state.pt, log.jsonl, stage2.pt, done.json
     models<suffix>/          stage1.onnx, stage2.onnx, manifest.json
+    val<suffix>/             predictions.jsonl, metrics.json on the validation split (--val-objects)
     eval<suffix>/            predictions.jsonl, metrics.json
 
 The suffix names a stage-2 variant: ``_<embedding>`` for another embedding than the
@@ -67,7 +68,7 @@ from transnet_infer.categories import CATEGORIES
 from transnet_infer.errors import DatasetError, InputError
 from transnet_infer.io import ClearPoseDataset, category_mean_sizes
 
-STEPS = ("data", "stage1", "stage2", "export", "eval", "report", "all")
+STEPS = ("data", "stage1", "stage2", "export", "validate", "eval", "report", "all")
 CONFIG_FILE = "config.json"
 DEFAULT_RUN_DIR = Path("~/.cache/transnet-infer/run")
 
@@ -408,32 +409,36 @@ def step_export(run: Run, budget: Budget, stop: StopFlag) -> bool:
     return True
 
 
-def step_eval(run: Run, budget: Budget, stop: StopFlag) -> bool:
-    """Estimator over the test split -> predictions.jsonl (resumable), then the pose report."""
+def _estimate_and_score(run: Run, refs, out: Path, held_out: frozenset[int] | None, budget: Budget,
+                        stop: StopFlag, name: str, seed: int):
+    """The Estimator (point draws of ``seed``) over ``refs`` -> ``out/predictions.jsonl``
+    (resumable), then the pose report; None when it stopped early. ``held_out``: only those
+    objects are estimated and scored (the validation split inside training frames); None: every
+    instance."""
     from transnet_infer.estimator import Estimator
     from transnet_infer.evaluation import PoseRecord, evaluate_poses
 
     c = run.config
-    out = run.variant("eval")
     out.mkdir(parents=True, exist_ok=True)
     pred_path = out / "predictions.jsonl"
     done = resume_records(pred_path)
-    estimator = Estimator(run.variant("models"), threads=c.threads, seed=c.seed)
+    estimator = Estimator(run.variant("models"), threads=c.threads, seed=seed)
     ds = ClearPoseDataset(run.data_root, load_true=False)
     gt = []
     with open(pred_path, "a") as f:
-        for ref in split_refs(run.data_root, resolve_split(run.data_root, "test", c.test_sets)):
+        for ref in refs:
             frame = ds.load(ref)
             # As `transnet-infer eval`: an instance with no pixel in the label image is not scored.
             visible = set(np.unique(frame.label).tolist())
-            gt.extend(PoseRecord.make(frame.key, i.object_id, i.category, i.R, i.t, i.size)
-                      for i in frame.instances if i.object_id in visible)
+            scored = [i for i in frame.instances
+                      if i.object_id in visible and (held_out is None or i.object_id in held_out)]
+            gt.extend(PoseRecord.make(frame.key, i.object_id, i.category, i.R, i.t, i.size) for i in scored)
             if frame.key in done:
                 continue
             if stop.requested or not budget.allows(5.0):
-                log("eval: out of time; rerun to continue")
-                return False
-            categories = {i.object_id: i.category for i in frame.instances}
+                log(f"{name}: out of time; rerun to continue")
+                return None
+            categories = {i.object_id: i.category for i in (frame.instances if held_out is None else scored)}
             try:
                 record = estimator.estimate(frame.rgb, frame.depth, frame.K, frame.label, categories).to_dict(frame.key)
             except InputError as exc:
@@ -443,9 +448,51 @@ def step_eval(run: Run, budget: Budget, stop: StopFlag) -> bool:
             f.flush()
     preds = [{"frame": r["frame"], **o} for r in done.values() for o in r["objects"]]
     report = evaluate_poses(gt, preds)
-    atomic_write_json(out / "metrics.json", {k: v for k, v in report.to_dict().items() if k != "instances"})
-    log(f"eval ({c.features}): {len(done)} frames, mean " +
-         ", ".join(f"{k} {v:.1f}" for k, v in report.mean.items() if np.isfinite(v)))
+    metrics = {k: v for k, v in report.to_dict().items() if k != "instances"}
+    log(f"{name} ({c.features}): {len(done)} frames, mean " +
+        ", ".join(f"{k} {v:.1f}" for k, v in report.mean.items() if np.isfinite(v)))
+    return report, metrics
+
+
+def step_eval(run: Run, budget: Budget, stop: StopFlag) -> bool:
+    """Estimator over the test split -> predictions.jsonl (resumable), then the pose report."""
+    c = run.config
+    out = run.variant("eval")
+    result = _estimate_and_score(run, split_refs(run.data_root, resolve_split(run.data_root, "test", c.test_sets)),
+                                 out, None, budget, stop, "eval", c.seed)
+    if result is None:
+        return False
+    atomic_write_json(out / "metrics.json", result[1])
+    return True
+
+
+def validation_score(mean: Mapping[str, float]) -> float:
+    """One number per model folder to choose among runs by: the mean of the pose report's mean
+    metrics (every threshold of docs/SPEC.md §5, none preferred)."""
+    values = [v for v in mean.values() if np.isfinite(v)]
+    return float(np.mean(values)) if values else float("nan")
+
+
+def step_validate(run: Run, budget: Budget, stop: StopFlag) -> bool:
+    """The exported models through the whole Estimator on the validation split's instances, in
+    their training frames -> ``val<suffix>/`` (predictions.jsonl, metrics.json with ``score``)."""
+    held_out = val_objects(run)
+    if not held_out:
+        log("validate: no validation split in this run (--val-objects 0); nothing to do")
+        return True
+    keys = {w.key for w in load_windows(run.dir / "cache" / "train") if w.object_id in held_out}
+    refs = [r for r in split_refs(run.data_root, resolve_split(run.data_root, "train", run.config.train_sets))
+            if r.key in keys]
+    out = run.variant("val")
+    # One draw of points for every run (the Estimator's default seed, not the run's): runs of
+    # other seeds are compared on the same draws.
+    result = _estimate_and_score(run, refs, out, held_out, budget, stop, "validate", 0)
+    if result is None:
+        return False
+    report, metrics = result
+    score = validation_score(report.mean)
+    atomic_write_json(out / "metrics.json", {"score": score, "objects": sorted(held_out), **metrics})
+    log(f"validate: score {score:.2f} (mean of the mean metrics) on {len(refs)} frames")
     return True
 
 
@@ -463,11 +510,11 @@ def run_step(step: str, run: Run, budget: Budget, max_steps: int | None = None,
         # The report sets the variants beside the full features: a variant's run leaves it to that one.
         main = (run.config.features == "full" and run.config.stage2_inputs == "estimated"
                 and run.config.embedding == "pointformer")
-        chain = ("data", "stage1", "stage2", "export", "eval") + (("report",) if main else ())
+        chain = ("data", "stage1", "stage2", "export", "validate", "eval") + (("report",) if main else ())
     with StopFlag() as stop:
         for name in chain:
             fn = {"data": step_data, "stage1": step_stage1, "stage2": step_stage2, "export": step_export,
-                  "eval": step_eval, "report": step_report}[name]
+                  "validate": step_validate, "eval": step_eval, "report": step_report}[name]
             kwargs = {"max_steps": max_steps} if name in ("stage1", "stage2") else {}
             if name == "stage1":
                 kwargs["nets"] = nets

@@ -95,8 +95,7 @@ def test_masked_stage2_checks_the_net_width():
     assert "point_dim" not in PointformerNet(dim=16, heads=2).config  # 10-feature configs unchanged
 
 
-@pytest.mark.parametrize(("b", "n"), [(1, 32), (4, 17)])
-def test_exported_graph_normalises_like_torch(tmp_path, b, n):
+def test_exported_graph_normalises_like_torch(tmp_path):
     torch.manual_seed(0)
     net = PointformerNet(dim=16, blocks=1, heads=2, ffn_mult=2, global_dim=16, decoder_dim=16,
                          point_dim=NORMALIZED_DIM)
@@ -107,11 +106,13 @@ def test_exported_graph_normalises_like_torch(tmp_path, b, n):
     manifest = export_models(tmp_path, stage1, module, patch_size=32, num_points=32, mean_sizes=sizes,
                              provenance={"trained": False, "data_seed": None, "data": "test", "command": "pytest"})
     assert json.loads(manifest.read_text())["stage2"]["inputs"]["points"] == [-1, -1, 10]
-    points, xyz = _instance(b, n, seed=b + n)
-    onehot = np.eye(len(CATEGORIES), dtype=np.float32)[np.arange(b) % len(CATEGORIES)]
-    feeds = {"points": points.astype(np.float32), "xyz": xyz.astype(np.float32), "category": onehot}
-    got = ort.InferenceSession(str(tmp_path / "stage2.onnx"), providers=["CPUExecutionProvider"]).run(None, feeds)
-    with torch.no_grad():
-        want = module(*(torch.from_numpy(v) for v in feeds.values()))
-    for g, w in zip(got, want, strict=True):
-        np.testing.assert_allclose(g, w.numpy(), rtol=1e-4, atol=1e-5)
+    session = ort.InferenceSession(str(tmp_path / "stage2.onnx"), providers=["CPUExecutionProvider"])
+    for b, n in ((1, 32), (4, 17)):  # the exported N and another, one batch and several
+        points, xyz = _instance(b, n, seed=b + n)
+        onehot = np.eye(len(CATEGORIES), dtype=np.float32)[np.arange(b) % len(CATEGORIES)]
+        feeds = {"points": points.astype(np.float32), "xyz": xyz.astype(np.float32), "category": onehot}
+        got = session.run(None, feeds)
+        with torch.no_grad():
+            want = module(*(torch.from_numpy(v) for v in feeds.values()))
+        for g, w in zip(got, want, strict=True):
+            np.testing.assert_allclose(g, w.numpy(), rtol=1e-4, atol=1e-5)

@@ -35,6 +35,7 @@ from export.train.data import (  # noqa: E402
 from export.train.loop import Budget, read_log, resume_records  # noqa: E402
 from export.train.recipe import RecipeConfig  # noqa: E402
 from export.train.recipe import _stage1_settings as _recipe_stage1_settings  # noqa: E402
+from export.train.validation import choose_val_objects  # noqa: E402
 from transnet_infer.categories import CATEGORIES  # noqa: E402
 from transnet_infer.errors import InputError, ModelError  # noqa: E402
 from transnet_infer.evaluation.plots import CURVES  # noqa: E402
@@ -47,7 +48,7 @@ TINY_STAGE2 = {"dim": 32, "blocks": 1, "heads": 2, "ffn_mult": 2, "global_dim": 
 GCN_NARROW = {"widths": [[8, 8], [16, 16], [24]], "neighbours": 4, "supports": 3, "pool_neighbours": 2,
               "pool_stride": 2, "decoder_dim": 16}
 SYNTH_ARGS = ["--split", "both", "--scenes", "6", "--test-scenes", "1", "--frames", "2", "--seed", "3",
-              "--width", "96", "--height", "72", "--spp", "2", "--workers", "1", "--train-instances", "1",
+              "--width", "96", "--height", "72", "--spp", "2", "--workers", "1", "--train-instances", "2",
               "--test-instances", "1", "--no-progress"]
 
 
@@ -473,7 +474,8 @@ def test_recipe_all_steps_and_variants_on_the_tiny_set(tiny, tmp_path):
               "--min-mask-px", "8",
               "--depth-width", "4", "--normals-width", "4", "--stage2-net", json.dumps(TINY_STAGE2),
               "--num-points", "32", "--depth-epochs", "1", "--normals-epochs", "1", "--stage2-epochs", "1",
-              "--depth-batch", "4", "--normals-batch", "4", "--stage2-batch", "4", "--stage2-views", "1"]
+              "--depth-batch", "4", "--normals-batch", "4", "--stage2-batch", "4", "--stage2-views", "1",
+              "--val-objects", "1"]
     assert train_main(["stage1", *common]) == 1  # no cache yet: the error names the missing index
     assert train_main(["data", *common]) == 0
     assert train_main(["stage1", "--run-dir", str(run), "--max-steps", "2"]) == EXIT_STOPPED
@@ -487,7 +489,20 @@ def test_recipe_all_steps_and_variants_on_the_tiny_set(tiny, tmp_path):
     # Provenance paths are relative to the run folder, wherever the command ran from.
     assert manifest["provenance"]["command"].endswith("--run-dir . --features no_normals")
     assert "/tmp/" not in (run / "models_no_normals" / "manifest.json").read_text()
-    train_ids = sorted(json.loads((run / "cache" / "train" / "index.json").read_text())["object_ids"])
+    # The validation split: one shape per category, out of stage 1's and stage 2's training and
+    # the size prior; the whole Estimator scored on its instances, in their training frames.
+    cached = load_windows(run / "cache" / "train")
+    held_out = choose_val_objects({w.object_id: w.category for w in cached}, 1)
+    assert len(held_out) == len(CATEGORIES)
+    val = json.loads((run / "val_no_normals" / "metrics.json").read_text())
+    assert val["objects"] == sorted(held_out)
+    assert val["score"] == pytest.approx(np.mean([v for v in val["mean"].values() if v == v]))
+    val_frames = [json.loads(x) for x in (run / "val_no_normals" / "predictions.jsonl").read_text().splitlines()]
+    assert sorted(r["frame"] for r in val_frames) == sorted({w.key for w in cached if w.object_id in held_out})
+    assert {o["object_id"] for r in val_frames for o in r["objects"]} <= held_out
+    s2_provenance = manifest["provenance"]["training"]["stage2"]["validation"]
+    assert s2_provenance["objects"] == sorted(held_out) and s2_provenance["step"] == s2_provenance["selected_step"]
+    train_ids = sorted(set(json.loads((run / "cache" / "train" / "index.json").read_text())["object_ids"]) - held_out)
     expected = category_mean_sizes(root, object_ids=train_ids)
     for c in manifest["categories"]:
         np.testing.assert_allclose(c["mean_size"], expected[c["name"]])
