@@ -29,7 +29,7 @@ import shlex
 import subprocess
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
@@ -233,25 +233,18 @@ def _data_fingerprint(run: Run) -> dict[str, Any]:
     return out
 
 
-def val_objects(run: Run) -> frozenset[int]:
-    """The object ids held out as the validation split (``RecipeConfig.val_objects`` per category)."""
+def val_objects(run: Run, windows: Sequence[InstanceWindow]) -> frozenset[int]:
+    """The object ids held out as the validation split (``RecipeConfig.val_objects`` per
+    category), drawn from the shapes of ``windows`` (the run's cached training instances)."""
     if not run.config.val_objects:
         return frozenset()
-    categories = {w.object_id: w.category for w in load_windows(run.dir / "cache" / "train")}
-    return choose_val_objects(categories, run.config.val_objects)
+    return choose_val_objects({w.object_id: w.category for w in windows}, run.config.val_objects)
 
 
-def training_windows(run: Run) -> list[InstanceWindow]:
-    """The cached training instances less the validation split's."""
-    held_out = val_objects(run)
-    return [w for w in load_windows(run.dir / "cache" / "train") if w.object_id not in held_out]
-
-
-def training_mean_sizes(run: Run) -> dict[str, list[float]]:
-    """Category mean sizes over the meshes of the training instances only (the size prior): the
-    validation split's shapes are left out."""
+def training_mean_sizes(run: Run, held_out: frozenset[int] = frozenset()) -> dict[str, list[float]]:
+    """Category mean sizes over the meshes of the training instances only (the size prior), less
+    the ``held_out`` shapes of the validation split."""
     index = load_index(run.dir / "cache" / "train")
-    held_out = val_objects(run)
     sizes = category_mean_sizes(run.data_root, object_ids=[i for i in index.object_ids if i not in held_out])
     missing = [c.name for c in CATEGORIES if c.name not in sizes]
     if missing:
@@ -325,7 +318,9 @@ def step_stage1(run: Run, budget: Budget, stop: StopFlag, max_steps: int | None 
     core each); the freeze waits until both are done.
     """
     c = run.config
-    dataset = PatchDataset(training_windows(run), _geometry(c), _augment(c), c.seed)
+    windows = load_windows(run.dir / "cache" / "train")
+    held_out = val_objects(run, windows)
+    dataset = PatchDataset([w for w in windows if w.object_id not in held_out], _geometry(c), _augment(c), c.seed)
     fingerprint = _data_fingerprint(run)
     for net in nets or s1.NETS:
         settings = _stage1_settings(c, net)
@@ -372,8 +367,8 @@ def step_stage2(run: Run, budget: Budget, stop: StopFlag, max_steps: int | None 
     if not complete:
         log("stage2: out of time while precomputing stage-1 outputs; rerun to continue")
         return False
-    held_out = val_objects(run)
-    sizes = training_mean_sizes(run)
+    held_out = val_objects(run, windows)
+    sizes = training_mean_sizes(run, held_out)
     dataset = s2.PointCloudDataset(inputs, sizes, c.num_points, c.seed, c.patch_size, c.stage2_oversample,
                                    objects=(held_out, True) if held_out else None)
     # The validation draw is fixed (VAL_SEED), not the training seed's: seeds are compared on it.
@@ -476,11 +471,12 @@ def validation_score(mean: Mapping[str, float]) -> float:
 def step_validate(run: Run, budget: Budget, stop: StopFlag) -> bool:
     """The exported models through the whole Estimator on the validation split's instances, in
     their training frames -> ``val<suffix>/`` (predictions.jsonl, metrics.json with ``score``)."""
-    held_out = val_objects(run)
-    if not held_out:
+    if not run.config.val_objects:
         log("validate: no validation split in this run (--val-objects 0); nothing to do")
         return True
-    keys = {w.key for w in load_windows(run.dir / "cache" / "train") if w.object_id in held_out}
+    windows = load_windows(run.dir / "cache" / "train")
+    held_out = val_objects(run, windows)
+    keys = {w.key for w in windows if w.object_id in held_out}
     refs = [r for r in split_refs(run.data_root, resolve_split(run.data_root, "train", run.config.train_sets))
             if r.key in keys]
     out = run.variant("val")

@@ -480,13 +480,11 @@ class BestCheckpoint:
                  score: Callable[[nn.Module, PointCloudDataset], Any] = validate):
         self.out_dir, self.model, self.dataset = Path(out_dir), model, dataset
         self.score = score
-        self.log: LossLog | None = None
-        self.records: list[dict[str, Any]] = []
+        self.records: list[dict[str, Any]] | None = None  # val.jsonl's, once cut back on the first call
 
     def checkpoint(self, step: int) -> None:
-        if self.log is None:
-            self.log = LossLog(self.out_dir / VAL_LOG, step)
-            self.log.close()
+        if self.records is None:
+            LossLog(self.out_dir / VAL_LOG, step).close()  # drops the lines after the resumed step
             self.records = read_log(self.out_dir / VAL_LOG)
         if any(r["step"] == step for r in self.records):
             return
@@ -501,7 +499,7 @@ class BestCheckpoint:
 
     def best(self) -> dict[str, Any] | None:
         """The best record so far (the earliest of equal scores), or None."""
-        return max(self.records, key=lambda r: (r["score"], -r["step"]), default=None)
+        return max(self.records or (), key=lambda r: (r["score"], -r["step"]), default=None)
 
     def best_state(self) -> dict[str, torch.Tensor]:
         saved = torch.load(self.out_dir / BEST_FILE, map_location="cpu", weights_only=True)
