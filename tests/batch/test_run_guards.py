@@ -100,27 +100,35 @@ def test_two_predict_processes_into_one_folder(clearpose, tmp_path):
 
 
 def test_ctrl_c_during_start_up_exits_130_without_a_traceback(clearpose, tmp_path):
-    # -X importtime reports each import as it completes: the signal goes as soon as the command
-    # has begun to import numpy, while opencv and onnxruntime are still to come. (Before the
-    # command runs, Python's own start-up is not ours to quieten.)
+    # The command is held inside its first import of numpy (a finder that waits there), and the
+    # signal goes only then: opencv and onnxruntime are still to come, whatever the machine's load.
+    # (Watching -X importtime output raced: a loaded machine let the child finish first.)
     # A shell starts background jobs with SIGINT ignored, and Python keeps an inherited SIG_IGN:
     # the child gets the default disposition, as under a terminal, whatever ran these tests.
+    code = (
+        "import runpy, sys, time\n"
+        "class Hold:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name == 'numpy':\n"
+        "            sys.meta_path.remove(self)\n"
+        "            print('importing numpy', file=sys.stderr, flush=True)\n"
+        "            time.sleep(120)\n"
+        "        return None\n"
+        "assert 'numpy' not in sys.modules\n"
+        "sys.meta_path.insert(0, Hold())\n"
+        "runpy.run_module('transnet_infer.cli', run_name='__main__', alter_sys=True)\n")
     proc = subprocess.Popen(
-        [sys.executable, "-X", "importtime", "-m", "transnet_infer.cli", "predict", str(clearpose), "-o",
-         str(tmp_path / "out"), "--no-progress"],
+        [sys.executable, "-c", code, "predict", str(clearpose), "-o", str(tmp_path / "out"), "--no-progress"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-    seen = []
-    for line in proc.stderr:
-        seen.append(line)
-        if "| numpy" in line or "|   numpy" in line or " numpy." in line:
-            proc.send_signal(signal.SIGINT)
-            break
+    first = proc.stderr.readline()
+    assert first.strip() == "importing numpy", first
+    proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=120)
-    err = "".join(seen) + err
     assert proc.returncode == 130, err[-2000:]
     assert "Traceback" not in err and "KeyboardInterrupt" not in err
-    assert err.rstrip().endswith("interrupted") or "interrupted" in err.splitlines()[-1]
+    assert err.strip() == "interrupted"
+    assert not (tmp_path / "out" / "predictions.jsonl").exists()
 
 
 def test_the_commands_bop_defaults_are_the_librarys():
