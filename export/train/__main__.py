@@ -37,6 +37,8 @@ _HELP = {
     "stage2_init": "stage2.pt of an earlier run to fine-tune from (default: fresh weights)",
     "stage2_inputs": "what stage 2 trains on: stage 1's depth and normals, or the ground truth (the paper's Table 6)",
     "stage2_input_norm": "point features as the graph gets them (none) or normalised per instance in the graph",
+    "depth_smooth_weight": ("weight of the depth loss's shape term (1 - cos between the normals of the "
+                            "predicted and the true depth) against its MSE in m^2"),
     "normals_object_weight": "weight of the instance's own pixels in the normal loss (1: every patch pixel alike)",
     "stage2_oversample": ("times each instance of a category is seen per stage-2 epoch, as JSON, "
                           'e.g. \'{"tableware": 3}\''),

@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from export.losses import DEPTH_SMOOTH_WEIGHT
 from export.nets.point_inputs import masked_for_export
 from export.to_onnx import export_models, load_checkpoint
 from export.train import stage1 as s1
@@ -105,6 +106,7 @@ class RecipeConfig:
     depth_epochs: int = 8
     depth_batch: int = 8
     depth_lr: float = 1e-3
+    depth_smooth_weight: float = DEPTH_SMOOTH_WEIGHT
     normals_epochs: int = 8
     normals_batch: int = 8
     normals_lr: float = 1e-3
@@ -304,7 +306,8 @@ def step_data(run: Run, budget: Budget, stop: StopFlag) -> bool:
 
 def _stage1_settings(c: RecipeConfig, net: str) -> s1.Stage1Settings:
     prefix = "depth" if net == "depth" else "normals"
-    extra = {"object_weight": c.normals_object_weight} if net == "normals" else {}
+    extra = ({"object_weight": c.normals_object_weight} if net == "normals"
+             else {"smooth_weight": c.depth_smooth_weight})
     return replace(s1.DEFAULTS[net], epochs=getattr(c, f"{prefix}_epochs"), batch_size=getattr(c, f"{prefix}_batch"),
                    lr=getattr(c, f"{prefix}_lr"), width=getattr(c, f"{prefix}_width"), seed=c.seed,
                    checkpoint_every=c.checkpoint_every, precision=c.precision, init=c.stage1_init, **extra)

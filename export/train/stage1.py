@@ -59,7 +59,7 @@ class Stage1Settings:
         Fractions of the total steps where the learning rate is multiplied by ``gamma``.
     gamma : float
     smooth_weight : float
-        Weight of the depth smoothness term (the paper's 0.001).
+        Depth only: weight of the depth loss's shape term (the paper's 0.001).
     object_weight : float
         Normals only: weight of the instance's own pixels in the loss against 1 for the rest of
         the patch (``export.losses.normal_loss``).
@@ -105,6 +105,10 @@ class Stage1Settings:
             raise InputError("object_weight", f"must be finite and > 0, got {self.object_weight}")
         if self.net == "depth" and self.object_weight != 1.0:
             raise InputError("object_weight", "applies to the normal net only")
+        if not (np.isfinite(self.smooth_weight) and self.smooth_weight >= 0):
+            raise InputError("smooth_weight", f"must be finite and >= 0, got {self.smooth_weight}")
+        if self.net == "normals" and self.smooth_weight != DEPTH_SMOOTH_WEIGHT:
+            raise InputError("smooth_weight", "applies to the depth net only")
 
 
 DEFAULTS: Mapping[str, Stage1Settings] = {
