@@ -183,20 +183,27 @@ def test_stage1_overfits_a_fixed_batch(tiny, tmp_path, net):
 
 
 
+def _first_records(tiny, tmp_path, net: str, **weights) -> dict[float, dict]:
+    """The first logged step of a one-epoch training per value of one loss weight (same init and batch)."""
+    (name, values), = weights.items()
+    _, windows = tiny
+    ds = PatchDataset(windows[:4], PatchGeometry(P), AugmentConfig.off(), seed=0)
+    records = {}
+    for w in values:
+        out = tmp_path / str(w)
+        s1.train_stage1(out, ds, _stage1_settings(net, epochs=1, **{name: w}), NormConstants(), Budget(None),
+                        {"test": 1})
+        records[w] = read_log(out / "log.jsonl")[0]
+    return records
+
+
 def test_normal_object_weight_is_a_normals_setting_that_reaches_the_loss(tiny, tmp_path):
     with pytest.raises(InputError, match="object_weight"):
         _stage1_settings("depth", object_weight=2.0)
     with pytest.raises(InputError, match="object_weight"):
         _stage1_settings("normals", object_weight=0.0)
-    _, windows = tiny
-    ds = PatchDataset(windows[:4], PatchGeometry(P), AugmentConfig.off(), seed=0)
-    losses = {}
-    for w in (1.0, 8.0):
-        out = tmp_path / str(w)
-        s1.train_stage1(out, ds, _stage1_settings("normals", epochs=1, object_weight=w), NormConstants(),
-                        Budget(None), {"test": 1})
-        losses[w] = read_log(out / "log.jsonl")[0]["loss"]
-    assert losses[8.0] != pytest.approx(losses[1.0], rel=1e-3)  # same weights and batch: only the weighting differs
+    records = _first_records(tiny, tmp_path, "normals", object_weight=(1.0, 8.0))
+    assert records[8.0]["loss"] != pytest.approx(records[1.0]["loss"], rel=1e-3)  # only the weighting differs
     config = RecipeConfig(normals_object_weight=3.0)
     assert _recipe_stage1_settings(config, "normals").object_weight == 3.0
     assert _recipe_stage1_settings(config, "depth").object_weight == 1.0
@@ -207,21 +214,15 @@ def test_depth_smooth_weight_is_a_depth_setting_that_reaches_the_loss(tiny, tmp_
         _stage1_settings("normals", smooth_weight=0.01)
     with pytest.raises(InputError, match="smooth_weight"):
         _stage1_settings("depth", smooth_weight=-1.0)
-    _, windows = tiny
-    ds = PatchDataset(windows[:4], PatchGeometry(P), AugmentConfig.off(), seed=0)
-    records = {}
-    for w in (0.0, 0.5):
-        out = tmp_path / str(w)
-        s1.train_stage1(out, ds, _stage1_settings("depth", epochs=1, smooth_weight=w), NormConstants(),
-                        Budget(None), {"test": 1})
-        records[w] = read_log(out / "log.jsonl")[0]
-    # Same weights and batch: the total is the MSE plus the weighted shape term, as logged.
+    records = _first_records(tiny, tmp_path, "depth", smooth_weight=(0.0, 0.5))
+    # The total is the MSE plus the weighted shape term, as logged.
     for w, r in records.items():
         assert r["loss"] == pytest.approx(r["mse"] + w * r["smooth"], rel=1e-4)
     assert records[0.5]["smooth"] > 0
     config = RecipeConfig(depth_smooth_weight=0.02)
     assert _recipe_stage1_settings(config, "depth").smooth_weight == 0.02
     assert _recipe_stage1_settings(config, "normals").smooth_weight == s1.DEFAULTS["normals"].smooth_weight
+
 
 def test_resume_after_a_crash_repeats_the_same_losses(tiny, tmp_path):
     _, windows = tiny
