@@ -114,37 +114,38 @@ def main(argv: list[str] | None = None) -> int:
     for ref in ds.refs():
         f = ds.load(ref)
         visible = set(np.unique(f.label).tolist())
-        cats = {i.object_id: i.category for i in f.instances if i.object_id in visible}
-        if CATEGORY not in cats.values():
+        # Each instance is estimated on its own (its crop, its points, its seed): the others are not run.
+        cats = {i.object_id: i.category for i in f.instances if i.object_id in visible and i.category == CATEGORY}
+        if not cats:
             continue
         given = dict(completed_depth=f.depth_true, normals=f.normals) if truth else {}
         estimates = {e.object_id: e for e in est.estimate(f.rgb, f.depth, f.K, f.label, cats, **given).instances}
         patches, _ = est.stage1(f.rgb, f.depth, f.label, cats)
         gt = {i.object_id: i for i in f.instances}
         for patch in patches:
-            if patch.category != CATEGORY or patch.object_id not in estimates:
+            if patch.object_id not in estimates:
                 continue
             u, v = patch.box.patch_pixel_centres()
             true_depth = crop_patch(f.depth_true, patch.box, cv2.INTER_NEAREST)
             inside = patch.mask & (true_depth > 0) & (patch.completed_depth > 0)
             if inside.sum() < 20:
                 continue
-            z_true = backproject(f.K, u[inside], v[inside], true_depth[inside])
-            z_used = z_true if truth else backproject(f.K, u[inside], v[inside], patch.completed_depth[inside])
+            p_true = backproject(f.K, u[inside], v[inside], true_depth[inside])
+            p_used = p_true if truth else backproject(f.K, u[inside], v[inside], patch.completed_depth[inside])
             e = estimates[patch.object_id]
             z = np.asarray(e.R)[:, 2]
             a, b = plane_axes(z)
-            pts = z_used - z_used.mean(axis=0)
+            pts = p_used - p_used.mean(axis=0)
             handle = handle_azimuth(np.stack([pts @ a, pts @ b], axis=1), args.tolerance)
-            x_true = np.asarray(gt[patch.object_id].R)[:, 0]
+            x_true = azimuth(np.asarray(gt[patch.object_id].R)[:, 0], a, b)
             rows.append({
                 "frame": f.key, "object_id": patch.object_id,
-                "network": angle_between(azimuth(np.asarray(e.R)[:, 0], a, b), azimuth(x_true, a, b)),
-                "handle": None if handle is None else angle_between(handle, azimuth(x_true, a, b)),
+                "network": angle_between(azimuth(np.asarray(e.R)[:, 0], a, b), x_true),
+                "handle": None if handle is None else angle_between(handle, x_true),
             })
             if not truth:
                 view = np.asarray(e.t) / np.linalg.norm(e.t)
-                d = z_used - z_true
+                d = p_used - p_true
                 d -= d.mean(axis=0)
                 along.append(float(np.abs(d @ view).mean()))
                 across.append(float(np.linalg.norm(d - np.outer(d @ view, view), axis=1).mean()))

@@ -182,7 +182,6 @@ def test_stage1_overfits_a_fixed_batch(tiny, tmp_path, net):
     assert s1.load_net(tmp_path / s1.NET_FILE, net).config["width"] == 4
 
 
-
 def _first_records(tiny, tmp_path, net: str, **weights) -> dict[float, dict]:
     """The first logged step of a one-epoch training per value of one loss weight (same init and batch)."""
     (name, values), = weights.items()
