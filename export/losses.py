@@ -31,6 +31,12 @@ def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return torch.where(mask, values, 0.0).sum() / mask.sum().clamp(min=1).to(values.dtype)
 
 
+def _instance_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """(B, 1, 1, 1) mean of each sample's ``values`` where ``mask`` (0 for an empty mask)."""
+    n = mask.sum(dim=(1, 2, 3), keepdim=True).clamp(min=1).to(values.dtype)
+    return torch.where(mask, values, 0.0).sum(dim=(1, 2, 3), keepdim=True) / n
+
+
 def _cosine(a: torch.Tensor, b: torch.Tensor, dim: int) -> torch.Tensor:
     return (safe_normalize(a, dim) * safe_normalize(b, dim)).sum(dim=dim)
 
@@ -88,8 +94,10 @@ def depth_loss(
     mask: torch.Tensor,
     pix_dirs: torch.Tensor,
     smooth_weight: float = DEPTH_SMOOTH_WEIGHT,
+    relief_weight: float = 0.0,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Depth-completion loss: MSE inside the mask + ``smooth_weight`` x normal cosine loss.
+    """Depth-completion loss: MSE inside the mask + ``smooth_weight`` x normal cosine loss
+    (+ ``relief_weight`` x the error of the depth's relief within each instance).
 
     Parameters
     ----------
@@ -103,22 +111,30 @@ def depth_loss(
         (B, 3, P, P) ``K^-1 [u, v, 1]`` of the patch pixel centres, see ``normals_from_depth``.
     smooth_weight : float
         Weight of the smoothness term; the paper uses 0.001.
+    relief_weight : float
+        Weight of the relief term (not in the paper; 0 leaves the paper's loss).
 
     Returns
     -------
     total : torch.Tensor
-        ``mse + smooth_weight * smooth``.
+        ``mse + smooth_weight * smooth + relief_weight * relief``.
     terms : dict
-        ``mse`` (m^2, over mask pixels) and ``smooth`` (mean 1 - cos between the normals of the
+        ``mse`` (m^2, over mask pixels), ``smooth`` (mean 1 - cos between the normals of the
         predicted and of the true depth, over pixels whose finite-difference stencil lies inside
-        the mask).
+        the mask) and ``relief`` (m^2: the MSE once each sample's mean error over its mask is
+        taken out, i.e. the error of the depth's offsets from the instance's mean; the MSE is
+        this plus the squared mean errors, so the term weights an instance's shape against its
+        distance, which stage 2 reads from the centroid only).
     """
     mask = mask & (gt > 0)  # a pixel without true depth can never count, whatever the caller passed
     mse = _masked_mean((pred - gt) ** 2, mask)
     n_pred, ok = normals_from_depth(pred, pix_dirs, mask)
     n_gt, _ = normals_from_depth(gt, pix_dirs, mask)
     smooth = _masked_mean(1.0 - _cosine(n_pred, n_gt, dim=1).unsqueeze(1), ok)
-    return mse + smooth_weight * smooth, {"mse": mse, "smooth": smooth}
+    err = torch.where(mask, pred - gt, 0.0)
+    relief = _masked_mean((err - _instance_mean(err, mask)) ** 2, mask)
+    total = mse + smooth_weight * smooth + relief_weight * relief
+    return total, {"mse": mse, "smooth": smooth, "relief": relief}
 
 
 def normal_loss(

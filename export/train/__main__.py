@@ -39,6 +39,8 @@ _HELP = {
     "stage2_input_norm": "point features as the graph gets them (none) or normalised per instance in the graph",
     "depth_smooth_weight": ("weight of the depth loss's shape term (1 - cos between the normals of the "
                             "predicted and the true depth) against its MSE in m^2"),
+    "depth_relief_weight": ("weight of the depth loss's relief term (its MSE once each instance's mean error "
+                            "is taken out: the shape within the mask) against the MSE; 0: off"),
     "normals_object_weight": "weight of the instance's own pixels in the normal loss (1: every patch pixel alike)",
     "stage2_oversample": ("times each instance of a category is seen per stage-2 epoch, as JSON, "
                           'e.g. \'{"tableware": 3}\''),

@@ -107,6 +107,7 @@ class RecipeConfig:
     depth_batch: int = 8
     depth_lr: float = 1e-3
     depth_smooth_weight: float = DEPTH_SMOOTH_WEIGHT
+    depth_relief_weight: float = 0.0
     normals_epochs: int = 8
     normals_batch: int = 8
     normals_lr: float = 1e-3
@@ -307,7 +308,7 @@ def step_data(run: Run, budget: Budget, stop: StopFlag) -> bool:
 def _stage1_settings(c: RecipeConfig, net: str) -> s1.Stage1Settings:
     prefix = "depth" if net == "depth" else "normals"
     extra = ({"object_weight": c.normals_object_weight} if net == "normals"
-             else {"smooth_weight": c.depth_smooth_weight})
+             else {"smooth_weight": c.depth_smooth_weight, "relief_weight": c.depth_relief_weight})
     return replace(s1.DEFAULTS[net], epochs=getattr(c, f"{prefix}_epochs"), batch_size=getattr(c, f"{prefix}_batch"),
                    lr=getattr(c, f"{prefix}_lr"), width=getattr(c, f"{prefix}_width"), seed=c.seed,
                    checkpoint_every=c.checkpoint_every, precision=c.precision, init=c.stage1_init, **extra)

@@ -60,6 +60,8 @@ class Stage1Settings:
     gamma : float
     smooth_weight : float
         Depth only: weight of the depth loss's shape term (the paper's 0.001).
+    relief_weight : float
+        Depth only: weight of the depth loss's relief term (``export.losses.depth_loss``; 0: off).
     object_weight : float
         Normals only: weight of the instance's own pixels in the loss against 1 for the rest of
         the patch (``export.losses.normal_loss``).
@@ -87,6 +89,7 @@ class Stage1Settings:
     milestones: tuple[float, ...] = (0.5, 0.8)
     gamma: float = 0.2
     smooth_weight: float = DEPTH_SMOOTH_WEIGHT
+    relief_weight: float = 0.0
     object_weight: float = 1.0
     width: int | None = None
     seed: int = 0
@@ -109,6 +112,10 @@ class Stage1Settings:
             raise InputError("smooth_weight", f"must be finite and >= 0, got {self.smooth_weight}")
         if self.net == "normals" and self.smooth_weight != DEPTH_SMOOTH_WEIGHT:
             raise InputError("smooth_weight", "applies to the depth net only")
+        if not (np.isfinite(self.relief_weight) and self.relief_weight >= 0):
+            raise InputError("relief_weight", f"must be finite and >= 0, got {self.relief_weight}")
+        if self.net == "normals" and self.relief_weight != 0.0:
+            raise InputError("relief_weight", "applies to the depth net only")
 
 
 DEFAULTS: Mapping[str, Stage1Settings] = {
@@ -193,10 +200,12 @@ def denormalize(out: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.
     return lo + out * (hi - lo)
 
 
-def depth_step_loss(net: nn.Module, batch: Mapping[str, torch.Tensor], smooth_weight: float):
+def depth_step_loss(net: nn.Module, batch: Mapping[str, torch.Tensor], smooth_weight: float,
+                    relief_weight: float = 0.0):
     """``depth_loss`` of the depth net on one batch of ``stage1_batch``."""
     pred = denormalize(net(batch["rgb"], batch["depth"]), batch["lo"], batch["hi"])
-    return depth_loss(pred, batch["depth_true"], batch["depth_mask"], batch["pix_dirs"], smooth_weight)
+    return depth_loss(pred, batch["depth_true"], batch["depth_mask"], batch["pix_dirs"], smooth_weight,
+                      relief_weight)
 
 
 def normals_step_loss(net: nn.Module, batch: Mapping[str, torch.Tensor], object_weight: float = 1.0):
@@ -251,7 +260,7 @@ def train_stage1(
 
     if settings.net == "depth":
         def loss_fn(model, batch):
-            return depth_step_loss(model, batch, settings.smooth_weight)
+            return depth_step_loss(model, batch, settings.smooth_weight, settings.relief_weight)
     else:
         def loss_fn(model, batch):
             return normals_step_loss(model, batch, settings.object_weight)

@@ -92,12 +92,31 @@ def test_depth_loss_averages_over_the_batch_mask_with_true_depth():
     assert terms["mse"].item() == pytest.approx(want, rel=1e-9)
 
 
+def test_depth_relief_term_is_the_error_about_each_instances_own_mean():
+    rng = np.random.default_rng(3)
+    gt = 0.5 + rng.random((3, 1, 7, 7))
+    pred = gt + 0.05 * rng.standard_normal((3, 1, 7, 7))
+    mask = rng.random((3, 1, 7, 7)) > np.array([0.2, 0.7, 0.9])[:, None, None, None]  # unequal sizes
+    gt[0, 0, 0, 0], mask[0, 0, 0, 0] = 0.0, True  # no true depth: out of both the mean and the term
+    dirs = np.broadcast_to(_pix_dirs(K0, 7, 7), (3, 3, 7, 7)).copy()
+    valid = mask & (gt > 0)
+    centred = np.concatenate([e - e.mean() for e in ((pred - gt)[b][valid[b]] for b in range(3))])
+    total, terms = depth_loss(*(torch.tensor(a) for a in (pred, gt, mask, dirs)), relief_weight=2.5)
+    assert terms["relief"].item() == pytest.approx(np.mean(centred ** 2), rel=1e-9)
+    assert total.item() == pytest.approx(terms["mse"].item() + 0.001 * terms["smooth"].item()
+                                         + 2.5 * np.mean(centred ** 2), rel=1e-9)
+    # An instance off by a constant distance has the right relief: only the MSE sees it.
+    shifted = gt + np.array([0.03, -0.02, 0.1])[:, None, None, None]
+    _, terms = depth_loss(*(torch.tensor(a) for a in (shifted, gt, mask, dirs)), relief_weight=1.0)
+    assert terms["relief"].item() == pytest.approx(0.0, abs=1e-15) and terms["mse"].item() > 1e-4
+
+
 def test_empty_mask_gives_zero_not_nan():
     z = torch.zeros(1, 1, 5, 5, dtype=T, requires_grad=True)
     total, terms = depth_loss(z, z.detach() + 1, torch.zeros(1, 1, 5, 5, dtype=torch.bool),
-                              torch.tensor(_pix_dirs(K0, 5, 5))[None])
+                              torch.tensor(_pix_dirs(K0, 5, 5))[None], relief_weight=1.0)
     total.backward()
-    assert total.item() == 0.0 and terms["smooth"].item() == 0.0
+    assert total.item() == 0.0 and terms["smooth"].item() == 0.0 and terms["relief"].item() == 0.0
     assert torch.isfinite(z.grad).all()
 
 

@@ -223,6 +223,21 @@ def test_depth_smooth_weight_is_a_depth_setting_that_reaches_the_loss(tiny, tmp_
     assert _recipe_stage1_settings(config, "normals").smooth_weight == s1.DEFAULTS["normals"].smooth_weight
 
 
+def test_depth_relief_weight_is_a_depth_setting_that_reaches_the_loss(tiny, tmp_path):
+    with pytest.raises(InputError, match="relief_weight"):
+        _stage1_settings("normals", relief_weight=1.0)
+    with pytest.raises(InputError, match="relief_weight"):
+        _stage1_settings("depth", relief_weight=float("nan"))
+    records = _first_records(tiny, tmp_path, "depth", relief_weight=(0.0, 3.0))
+    for w, r in records.items():
+        assert r["loss"] == pytest.approx(r["mse"] + s1.DEFAULTS["depth"].smooth_weight * r["smooth"]
+                                          + w * r["relief"], rel=1e-4)
+    assert 0 < records[3.0]["relief"] <= records[3.0]["mse"]  # the MSE less the squared mean errors
+    config = RecipeConfig(depth_relief_weight=2.0)
+    assert _recipe_stage1_settings(config, "depth").relief_weight == 2.0
+    assert _recipe_stage1_settings(config, "normals").relief_weight == 0.0
+
+
 def test_resume_after_a_crash_repeats_the_same_losses(tiny, tmp_path):
     _, windows = tiny
     ds = PatchDataset(windows[:8], PatchGeometry(P), AugmentConfig(), seed=1)
