@@ -127,11 +127,11 @@ def depth_loss(
         distance, which stage 2 reads from the centroid only).
     """
     mask = mask & (gt > 0)  # a pixel without true depth can never count, whatever the caller passed
-    mse = _masked_mean((pred - gt) ** 2, mask)
+    err = torch.where(mask, pred - gt, 0.0)
+    mse = _masked_mean(err ** 2, mask)
     n_pred, ok = normals_from_depth(pred, pix_dirs, mask)
     n_gt, _ = normals_from_depth(gt, pix_dirs, mask)
     smooth = _masked_mean(1.0 - _cosine(n_pred, n_gt, dim=1).unsqueeze(1), ok)
-    err = torch.where(mask, pred - gt, 0.0)
     relief = _masked_mean((err - _instance_mean(err, mask)) ** 2, mask)
     total = mse + smooth_weight * smooth + relief_weight * relief
     return total, {"mse": mse, "smooth": smooth, "relief": relief}
