@@ -13,7 +13,7 @@ import numpy as np
 from . import inputs
 from .errors import InputError, ModelError
 from .models import Category, Manifest, ModelSet
-from .pipeline import DEFAULT_UPRIGHT_WITHIN, crop, normalize, points, rotation
+from .pipeline import DEFAULT_UPRIGHT_WITHIN, crop, normalize, points, rotation, silhouette
 from .pipeline import support as plane
 from .results import FrameEstimate, InstanceEstimate, InstancePatches, SkippedInstance
 
@@ -28,7 +28,8 @@ class _Request:
     """One instance asked for, already cropped: key, category, detection score, box and patches.
 
     The full-size mask is dropped as soon as it is cropped, so a frame's memory grows by a few
-    patches per instance, not by an image per instance (60 masks of an 8K frame are 2 GB).
+    patches per instance, not by an image per instance (60 masks of an 8K frame are 2 GB); the
+    categories whose x the handle graph reads keep the mask's bounding window (``outline``).
     """
 
     object_id: int
@@ -41,6 +42,7 @@ class _Request:
     given_depth: np.ndarray | None = None
     given_normals: np.ndarray | None = None
     support: plane.Plane | None = None  # the plane it stands on, if one was found
+    outline: tuple[np.ndarray, tuple[int, int]] | None = None  # the mask's window and its (u0, v0)
 
 
 class Estimator:
@@ -357,6 +359,8 @@ class Estimator:
         for i, r in enumerate(keep):
             if finite[i] and r.category.x_axis == "footprint":
                 R[i] = _x_from_footprint(R[i], xyz[i])
+        if self.manifest.handle is not None:
+            R = self._x_from_silhouette(R, keep, finite, priors + out2["t_res"], K)
         estimates = []
         for i, r in enumerate(keep):
             if not finite[i]:
@@ -371,6 +375,34 @@ class Estimator:
             )
         timings["rotation"] = time.perf_counter() - t0
         return estimates, skipped
+
+    def _x_from_silhouette(self, R: np.ndarray, keep: list[_Request], finite: np.ndarray, t: np.ndarray,
+                           K: np.ndarray) -> np.ndarray:
+        """R with x read from the upright silhouette by the handle graph (z kept exactly), for the
+        instances that kept an outline and whose reading is at least the manifest's confidence."""
+        h = self.manifest.handle
+        views, numbers, frames, which = [], [], [], []
+        for i, r in enumerate(keep):
+            frame = silhouette.view_frame(t[i], R[i][:, 2]) if finite[i] and r.outline is not None else None
+            got = None if frame is None else silhouette.upright_view(
+                r.outline[0], K, r.outline[1], frame, h.size, h.fill, h.supersample)
+            if got is None:
+                continue
+            views.append(got[0])
+            numbers.append([np.sin(frame.elevation), got[1] * np.linalg.norm(t[i]) / h.length_scale])
+            frames.append(frame)
+            which.append(i)
+        if not which:
+            return R
+        logits = self._models.run("handle", {"mask": np.stack(views)[:, None],
+                                             "view": np.asarray(numbers, dtype=np.float32)},
+                                  self.chunk_size)["azimuth_logits"]
+        R = R.copy()
+        for i, frame, row in zip(which, frames, logits, strict=True):
+            phi, confidence = silhouette.read_azimuth(row, h.window)
+            if confidence >= h.min_confidence:
+                R[i] = rotation.rotation_from_axes(R[i][:, 2], silhouette.axis_at(phi, frame), 1.0, 0.0)
+        return R
 
     def _category(self, key: Any, argument: str) -> Category:
         try:
@@ -397,11 +429,16 @@ def _cropper(m: Manifest, rgb: np.ndarray, depth_m: np.ndarray, given_depth: np.
 
     def cropped(object_id: int, mask: np.ndarray, category: Category, score: float) -> _Request:
         box = crop.box_from_mask(mask, m.crop_scale, m.min_crop_px, m.patch_size)
+        outline = None
+        if m.handle is not None and category.name in m.handle.categories:
+            v0, v1, u0, u1 = crop.mask_bounds(mask)
+            outline = (np.array(mask[v0:v1 + 1, u0:u1 + 1], dtype=bool), (u0, v0))
         return _Request(
             object_id, category, score, box, *crop.crop_instance(rgb, depth_m, mask, box),
             None if given_depth is None else crop.crop_patch(given_depth, box, cv2.INTER_NEAREST),
             None if given_normals is None else crop.crop_patch(given_normals, box, cv2.INTER_NEAREST),
             None if support is None else plane.support_plane(depth_m, support[0], mask, support[1], object_id),
+            outline,
         )
 
     return cropped

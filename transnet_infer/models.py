@@ -36,7 +36,10 @@ METADATA_PRECISION_KEY = "transnet_infer.precision"
 STAGES = ("stage1", "stage2")
 # Optional graph entries: a replacement for one stage, picked by ModelSet(precision=...).
 INT8_ENTRY = "stage1_int8"
-GRAPH_ENTRIES = (*STAGES, INT8_ENTRY)
+# Optional graph entry: the handle net, which reads the azimuth of x from the upright silhouette
+# (``pipeline.silhouette``) for the categories it names; python -m export.silhouette adds it.
+HANDLE_ENTRY = "handle"
+GRAPH_ENTRIES = (*STAGES, INT8_ENTRY, HANDLE_ENTRY)
 # Where a category's x axis comes from: stage 2's x decoder, or the longer side of the least
 # rectangle holding the instance's points seen along the estimated z
 # (``pipeline.rotation.footprint_axis``; docs/SPEC.md §2.6, §6).
@@ -96,6 +99,29 @@ class GraphSpec:
 
 
 @dataclass(frozen=True)
+class HandleSpec:
+    """The handle graph and how to feed and read it (the manifest's ``handle`` entry).
+
+    ``graph`` takes ``mask`` (n, 1, size, size), the upright views of ``pipeline.silhouette``
+    made with ``fill`` and ``supersample``, and ``view`` (n, 2): the sine of the view's elevation
+    and the view's half-side over ``length_scale`` metres; it gives ``azimuth_logits`` (n, bins).
+    The azimuth is read over ``window`` bins each side of the best, and taken for the x axis of
+    the instances of ``categories`` where the probability in that window is ``min_confidence``
+    or more.
+    """
+
+    graph: GraphSpec
+    categories: tuple[str, ...]
+    size: int
+    bins: int
+    fill: float
+    supersample: int
+    length_scale: float
+    window: int
+    min_confidence: float
+
+
+@dataclass(frozen=True)
 class Manifest:
     """The parsed, validated ``manifest.json`` of a model folder."""
 
@@ -114,6 +140,12 @@ class Manifest:
     provenance: Mapping[str, Any]
     raw: Mapping[str, Any]
     stage1_int8: GraphSpec | None = None
+    handle: HandleSpec | None = None
+
+    def graph(self, entry: str) -> GraphSpec:
+        """The graph of a manifest entry (``GRAPH_ENTRIES``)."""
+        found = getattr(self, entry)
+        return found.graph if isinstance(found, HandleSpec) else found
 
     def facts(self) -> dict[str, Any]:
         """The manifest without its file entries: what each graph's metadata_props must repeat."""
@@ -161,6 +193,7 @@ class Manifest:
         # The int8 graph stands in for stage 1, so it must have stage 1's interface exactly.
         if int8 is not None and (int8.inputs, int8.outputs) != (stages["stage1"].inputs, stages["stage1"].outputs):
             raise ModelError(source, f"manifest field '{INT8_ENTRY}' must have the inputs and outputs of 'stage1'")
+        handle = _parse_handle(get.mapping(HANDLE_ENTRY), source, categories) if HANDLE_ENTRY in d else None
         return cls(
             format_version=version,
             patch_size=patch,
@@ -177,6 +210,7 @@ class Manifest:
             provenance=dict(get.mapping("provenance")),
             raw=json.loads(json.dumps(d)),
             stage1_int8=int8,
+            handle=handle,
         )
 
 
@@ -278,6 +312,38 @@ def _parse_graph(g: Mapping[str, Any], source: object, stage: str) -> GraphSpec:
         return out
 
     return GraphSpec(file=file, sha256=sha, inputs=shapes("inputs"), outputs=shapes("outputs"))
+
+
+def _parse_handle(h: Mapping[str, Any], source: object, categories: tuple[Category, ...]) -> HandleSpec:
+    graph = _parse_graph(h, source, HANDLE_ENTRY)
+    get = _Getter(h, source, prefix=f"{HANDLE_ENTRY}.")
+    mask, view, logits = graph.inputs.get("mask"), graph.inputs.get("view"), graph.outputs.get("azimuth_logits")
+    ok = (
+        sorted(graph.inputs) == ["mask", "view"] and list(graph.outputs) == ["azimuth_logits"]
+        and len(mask) == 4 and mask[1] == 1 and mask[2] == mask[3] and mask[2] >= 8
+        and list(view[1:]) == [2] and len(logits) == 2 and logits[1] >= 4
+    )
+    if not ok:
+        raise ModelError(source, f"manifest field '{HANDLE_ENTRY}' must take mask [-1, 1, S, S] and view [-1, 2] "
+                                 "and give azimuth_logits [-1, bins]")
+    names = get.list_("categories")
+    known = {c.name: c for c in categories}
+    if not names or any(not isinstance(n, str) or n not in known or known[n].symmetry != "none" for n in names):
+        raise get._bad("categories", "a non-empty list of the manifest's categories without symmetry")
+    fill = get.float_("fill", minimum=0.0)
+    if not 0.0 < fill <= 1.0:
+        raise get._bad("fill", "a number in (0, 1]")
+    length_scale = get.float_("length_scale", minimum=0.0)
+    if length_scale <= 0:
+        raise get._bad("length_scale", "a positive number")
+    window = get.int_("window", minimum=0)
+    if 2 * window + 1 >= logits[1]:
+        raise get._bad("window", f"an integer with 2 x window + 1 below the {logits[1]} bins")
+    min_confidence = get.float_("min_confidence", minimum=0.0)
+    if min_confidence > 1.0:
+        raise get._bad("min_confidence", "a number in [0, 1]")
+    return HandleSpec(graph, tuple(names), mask[2], logits[1], fill, get.int_("supersample", minimum=1),
+                      length_scale, window, min_confidence)
 
 
 def default_model_dir() -> Path:
@@ -418,10 +484,12 @@ class ModelSet:
                 f"precision 'int8' needs a '{INT8_ENTRY}' graph entry, and this manifest has none "
                 "(python -m export.quantize adds one)",
             )
+        if self.manifest.handle is not None:
+            stage_plans[HANDLE_ENTRY] = backends.StagePlan(HANDLE_ENTRY, stage_plans["stage2"].compute)
         self.backend, self.precision = backend, precision
         self._graphs: dict[str, backends.CompiledGraph] = {}
         for stage, sp in stage_plans.items():
-            spec: GraphSpec = getattr(self.manifest, sp.entry)
+            spec = self.manifest.graph(sp.entry)
             path = resolve_inside(self.model_dir, spec.file)
             try:
                 data = path.read_bytes()
@@ -440,7 +508,7 @@ class ModelSet:
         self.providers = tuple(getattr(s1, "providers", ()))
         self.device = s1.device
         self.stages = {
-            stage: {"graph": getattr(self.manifest, sp.entry).file,
+            stage: {"graph": self.manifest.graph(sp.entry).file,
                     "precision": "int8" if sp.entry == INT8_ENTRY else self._graphs[stage].precision}
             for stage, sp in stage_plans.items()
         }

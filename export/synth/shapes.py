@@ -338,13 +338,42 @@ def handle(start: tuple[float, float], end: tuple[float, float], reach: float,
     return loft(stations)
 
 
-def tableware(rng: np.random.Generator) -> Mesh:
+@dataclass(frozen=True)
+class TablewareRanges:
+    """Uniform ranges of the tableware's shape parameters (lengths in metres, the rest as factors
+    of the base radius or the height); the defaults are the rendered data sets' (docs/SYNTH.md).
+    ``mug_belly`` None: a mug's belly is its base radius, and no number is drawn for it."""
+
+    jug_p: float = 0.45
+    radius: tuple[float, float] = (0.03, 0.045)
+    mug_height: tuple[float, float] = (0.07, 0.11)
+    jug_height: tuple[float, float] = (0.11, 0.18)
+    mug_top: tuple[float, float] = (0.95, 1.15)
+    jug_top: tuple[float, float] = (0.75, 0.95)
+    mug_belly: tuple[float, float] | None = None
+    jug_belly: tuple[float, float] = (1.05, 1.25)
+    spout: tuple[float, float] = (0.25, 0.45)
+    handle_low: tuple[float, float] = (0.15, 0.35)
+    handle_high: tuple[float, float] = (0.7, 0.88)
+    tube: tuple[float, float] = (0.003, 0.006)
+    tube_width: tuple[float, float] = (0.005, 0.009)
+    reach: tuple[float, float] = (0.018, 0.032)
+
+
+DEFAULT_TABLEWARE = TablewareRanges()
+
+
+def tableware(rng: np.random.Generator, ranges: TablewareRanges = DEFAULT_TABLEWARE) -> Mesh:
     """Handled tableware with no rotational symmetry: mugs, and jugs with a spout (handle at +x)."""
-    is_jug = rng.random() < 0.45
-    Rb = rng.uniform(0.03, 0.045)
-    H = rng.uniform(0.07, 0.11) if not is_jug else rng.uniform(0.11, 0.18)
-    Rt = Rb * (rng.uniform(0.95, 1.15) if not is_jug else rng.uniform(0.75, 0.95))
-    mid = Rb * (1.0 if not is_jug else rng.uniform(1.05, 1.25))
+    r = ranges
+    is_jug = rng.random() < r.jug_p
+    Rb = rng.uniform(*r.radius)
+    H = rng.uniform(*r.mug_height) if not is_jug else rng.uniform(*r.jug_height)
+    Rt = Rb * (rng.uniform(*r.mug_top) if not is_jug else rng.uniform(*r.jug_top))
+    if is_jug:
+        mid = Rb * rng.uniform(*r.jug_belly)
+    else:
+        mid = Rb * (1.0 if r.mug_belly is None else rng.uniform(*r.mug_belly))
     control = [(0.0, 0.0), (Rb * 0.95, 0.0), (Rb, 0.004), (mid, 0.45 * H), (Rt, H)]
     wall = rng.uniform(0.002, 0.0035)
     outer = _smooth_outer(control)
@@ -354,13 +383,13 @@ def tableware(rng: np.random.Generator) -> Mesh:
         theta = np.arctan2(v[:, 1], v[:, 0])
         dtheta = np.angle(np.exp(1j * (theta - np.pi)))
         lift = np.clip((v[:, 2] - 0.6 * H) / (0.4 * H), 0.0, None)
-        v[:, :2] *= (1 + rng.uniform(0.25, 0.45) * np.exp(-(dtheta / 0.35) ** 2) * lift**2)[:, None]
+        v[:, :2] *= (1 + rng.uniform(*r.spout) * np.exp(-(dtheta / 0.35) ** 2) * lift**2)[:, None]
         body = Mesh(v, body.faces)
-    z1, z2 = H * rng.uniform(0.15, 0.35), H * rng.uniform(0.7, 0.88)
+    z1, z2 = H * rng.uniform(*r.handle_low), H * rng.uniform(*r.handle_high)
     # caps at 3/4 of the wall depth: inside the glass across the tube's width on curved walls
     r1, r2 = np.interp([z1, z2], outer[:, 1], outer[:, 0]) - 0.75 * wall
-    radii = (rng.uniform(0.003, 0.006), rng.uniform(0.005, 0.009))
-    grip = handle((r1, z1), (r2, z2), rng.uniform(0.018, 0.032), radii)
+    radii = (rng.uniform(*r.tube), rng.uniform(*r.tube_width))
+    grip = handle((r1, z1), (r2, z2), rng.uniform(*r.reach), radii)
     return box_centred(merge([body, grip]))
 
 

@@ -74,9 +74,9 @@ def gather(
     files = [{"file": MANIFEST_NAME, "bytes": (folder / MANIFEST_NAME).stat().st_size,
               "sha256": sha256_file(folder / MANIFEST_NAME), "expected": None}]
     for stage in GRAPH_ENTRIES:
-        spec = getattr(manifest, stage)
-        if spec is None:  # the optional int8 graph
+        if getattr(manifest, stage) is None:  # an optional graph (int8 stage 1, handle)
             continue
+        spec = manifest.graph(stage)
         path = folder / spec.file
         entry = {"entry": stage, "file": spec.file, "bytes": None, "sha256": None, "expected": spec.sha256}
         if path.is_file():

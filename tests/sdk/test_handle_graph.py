@@ -1,0 +1,164 @@
+"""The optional handle graph of a model folder: its manifest entry, its checks, and the x it gives.
+
+The graph here is built by hand: bin scores that ignore the view (a peak at one known bin), so the
+azimuth the Estimator must put the tableware's x at is known without running any of its code.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("onnx", reason="needs the 'export' extra: pip install '.[export]'")
+
+import onnx  # noqa: E402
+from backends import BACKENDS  # noqa: E402
+from modelfolders import copy_models, edit_manifest  # noqa: E402
+from onnx import TensorProto, helper  # noqa: E402
+
+from transnet_infer import Estimator, ModelError  # noqa: E402
+from transnet_infer.models import METADATA_MANIFEST_KEY, METADATA_STAGE_KEY, ModelSet, load_manifest, sha256_file  # noqa: E402
+from transnet_infer.pipeline import silhouette  # noqa: E402
+
+SIZE, BINS, PEAK_BIN = 32, 36, 7
+H, W = 120, 160
+K = np.array([[150.0, 0.0, 80.0], [0.0, 150.0, 60.0], [0.0, 0.0, 1.0]])
+
+
+def constant_graph(path: Path, facts: dict, stage: str = "handle", size: int = SIZE) -> None:
+    """logits = flatten(mask) @ 0 + view @ 0 + b, b a symmetric peak on PEAK_BIN."""
+    b = 4.0 * np.cos(silhouette.bin_centres(BINS) - silhouette.bin_centres(BINS)[PEAK_BIN])
+    inits = [
+        helper.make_tensor("w_mask", TensorProto.FLOAT, [size * size, BINS], np.zeros(size * size * BINS)),
+        helper.make_tensor("w_view", TensorProto.FLOAT, [2, BINS], np.zeros(2 * BINS)),
+        helper.make_tensor("b", TensorProto.FLOAT, [BINS], b.astype(np.float32)),
+    ]
+    nodes = [
+        helper.make_node("Flatten", ["mask"], ["flat"], axis=1),
+        helper.make_node("MatMul", ["flat", "w_mask"], ["a"]),
+        helper.make_node("MatMul", ["view", "w_view"], ["c"]),
+        helper.make_node("Add", ["a", "c"], ["ac"]),
+        helper.make_node("Add", ["ac", "b"], ["azimuth_logits"]),
+    ]
+    graph = helper.make_graph(
+        nodes, "handle",
+        [helper.make_tensor_value_info("mask", TensorProto.FLOAT, ["n", 1, size, size]),
+         helper.make_tensor_value_info("view", TensorProto.FLOAT, ["n", 2])],
+        [helper.make_tensor_value_info("azimuth_logits", TensorProto.FLOAT, ["n", BINS])], inits,
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    model.ir_version = 9
+    helper.set_model_props(model, {METADATA_MANIFEST_KEY: json.dumps(facts), METADATA_STAGE_KEY: stage})
+    onnx.save(model, str(path))
+
+
+def add_handle(folder: Path, **entry) -> Path:
+    facts = load_manifest(folder).facts()
+    constant_graph(folder / "handle.onnx", facts)
+
+    def edit(d):
+        d["handle"] = {"file": "handle.onnx", "sha256": sha256_file(folder / "handle.onnx"),
+                       "inputs": {"mask": [-1, 1, SIZE, SIZE], "view": [-1, 2]},
+                       "outputs": {"azimuth_logits": [-1, BINS]}, "categories": ["tableware"], "fill": 0.85,
+                       "supersample": 2, "length_scale": 0.1, "window": 2, "min_confidence": 0.0, **entry}
+
+    edit_manifest(folder, edit)
+    return folder
+
+
+@pytest.fixture()
+def with_handle(tmp_path) -> Path:
+    return add_handle(copy_models(tmp_path / "models"))
+
+
+@pytest.fixture(scope="module")
+def frame():
+    rng = np.random.default_rng(5)
+    rgb = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
+    v, u = np.mgrid[:H, :W]
+    depth = (0.8 + 0.001 * v).astype(np.float32)
+    label = np.zeros((H, W), np.int32)
+    label[(u - 50) ** 2 + (v - 60) ** 2 < 15**2] = 3
+    label[20:50, 100:130] = 7
+    depth[label == 3] = 0.0
+    depth[label == 7] -= 0.05
+    return rgb, depth, label
+
+
+CATEGORIES = {3: "tableware", 7: "container"}
+
+
+def test_the_handle_graph_is_loaded_and_listed(with_handle):
+    m = load_manifest(with_handle)
+    assert m.handle is not None and m.handle.categories == ("tableware",)
+    assert (m.handle.size, m.handle.bins, m.handle.window) == (SIZE, BINS, 2)
+    ms = ModelSet(with_handle)
+    assert ms.stages["handle"]["graph"] == "handle.onnx"
+    # The handle entry is a graph entry: it is not among the facts every graph repeats.
+    assert "handle" not in m.facts()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_tableware_x_takes_the_graphs_azimuth_and_nothing_else_moves(with_handle, tmp_path, frame, backend):
+    rgb, depth, label = frame
+    plain = Estimator(copy_models(tmp_path / "plain"), backend=backend).estimate(rgb, depth, K, label, CATEGORIES)
+    got = Estimator(with_handle, backend=backend).estimate(rgb, depth, K, label, CATEGORIES)
+    before, after = {e.object_id: e for e in plain.instances}, {e.object_id: e for e in got.instances}
+    # The container is not the graph's: unchanged.
+    np.testing.assert_array_equal(after[7].R, before[7].R)
+    np.testing.assert_array_equal(after[7].t, before[7].t)
+    e, p = after[3], before[3]
+    np.testing.assert_allclose(e.R[:, 2], p.R[:, 2], atol=1e-12)
+    np.testing.assert_allclose(e.t, p.t, atol=1e-12)
+    # The symmetric peak is read at its bin's centre; the view looks along the centre's ray
+    # (resting on the plane moves t along that ray, so the reported t has the same direction).
+    frame_ = silhouette.view_frame(e.t, e.R[:, 2])
+    expected = silhouette.axis_at(2 * math.pi * PEAK_BIN / BINS, frame_)
+    np.testing.assert_allclose(e.R[:, 0], expected, atol=1e-6)
+    assert not np.allclose(p.R[:, 0], expected, atol=1e-2)
+
+
+def test_below_min_confidence_the_network_x_is_kept(tmp_path, frame):
+    rgb, depth, label = frame
+    plain = Estimator(copy_models(tmp_path / "plain")).estimate(rgb, depth, K, label, CATEGORIES)
+    # The window holds well under all of the probability of this flat-ish peak.
+    folder = add_handle(copy_models(tmp_path / "models"), min_confidence=0.999)
+    got = Estimator(folder).estimate(rgb, depth, K, label, CATEGORIES)
+    for a, b in zip(plain.instances, got.instances, strict=True):
+        np.testing.assert_array_equal(a.R, b.R)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda h: h.update(categories=["bottle"]), "handle.categories"),
+    (lambda h: h.update(categories=[]), "handle.categories"),
+    (lambda h: h.update(window=18), "handle.window"),
+    (lambda h: h.update(fill=1.5), "handle.fill"),
+    (lambda h: h.update(length_scale=0.0), "handle.length_scale"),
+    (lambda h: h.update(min_confidence=1.5), "handle.min_confidence"),
+    (lambda h: h.update(supersample=0), "handle.supersample"),
+    (lambda h: h["inputs"].update(view=[-1, 3]), "'handle' must take mask"),
+    (lambda h: h.pop("fill"), "'handle.fill' is missing"),
+])
+def test_a_bad_handle_entry_is_named(with_handle, edit, message):
+    edit_manifest(with_handle, lambda d: edit(d["handle"]))
+    with pytest.raises(ModelError, match=message):
+        load_manifest(with_handle)
+
+
+def test_a_handle_graph_stamped_for_another_stage_is_refused(with_handle):
+    constant_graph(with_handle / "handle.onnx", load_manifest(with_handle).facts(), stage="stage2")
+    edit_manifest(with_handle, lambda d: d["handle"].update(sha256=sha256_file(with_handle / "handle.onnx")))
+    with pytest.raises(ModelError, match="expected 'handle'") as info:
+        ModelSet(with_handle)
+    assert Path(info.value.path).name == "handle.onnx"
+
+
+def test_a_handle_graph_of_another_view_size_is_refused(with_handle):
+    constant_graph(with_handle / "handle.onnx", load_manifest(with_handle).facts(), size=16)
+    edit_manifest(with_handle, lambda d: d["handle"].update(sha256=sha256_file(with_handle / "handle.onnx")))
+    with pytest.raises(ModelError, match="shape"):
+        ModelSet(with_handle)
