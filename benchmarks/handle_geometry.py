@@ -1,4 +1,4 @@
-"""Can geometry find the handle of tableware? Against stage 2's x axis, on a dataset with ground truth.
+"""Can geometry find the handle of tableware? Against the Estimator's x axis, on a dataset with ground truth.
 
     python benchmarks/handle_geometry.py ROOT [--models DIR] [--inputs estimated|ground_truth]
         [--tolerance 0.004] [--threads 2] [--json OUT]
@@ -10,8 +10,9 @@ with the depth stage 2 saw (stage 1's completed depth, or the true depth) and pr
 plane perpendicular to the estimate's z (the support plane's normal where one was found). A
 circle fitted by RANSAC to that projection stands for the body (a body of revolution); points
 outside it by more than ``MARGIN_M`` are the handle, and its direction from the circle's centre
-is a candidate x axis. Printed: the azimuth error about the estimated z of the network's x and
-of the handle's direction, against the true x; and, with estimated inputs, how far stage 1's
+is a candidate x axis. Printed: the azimuth error about the estimated z of the Estimator's x
+(stage 2's, or the handle graph's where the model folder has one: docs/SPEC.md §2.8) and of the
+handle's direction, against the true x; and, with estimated inputs, how far stage 1's
 points lie from the true ones along the view and across it (each instance's mean offset removed).
 """
 
@@ -166,7 +167,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{CATEGORY} x azimuth about the estimated z, {len(rows)} instances of {args.root} ({args.inputs} inputs)")
     print("| x from | found | median error | within 10 deg (of all) |")
     print("|---|---:|---:|---:|")
-    print(f"| stage 2 | 100% | {summary['network_median_deg']:.1f} deg | {summary['network_within_10']:.1f}% |")
+    source = "handle graph" if est.manifest.handle is not None else "stage 2"
+    print(f"| Estimator ({source}) | 100% | {summary['network_median_deg']:.1f} deg | "
+          f"{summary['network_within_10']:.1f}% |")
     med = "-" if summary["handle_median_deg"] is None else f"{summary['handle_median_deg']:.1f} deg"
     print(f"| handle geometry | {summary['handle_found']:.0f}% | {med} | {summary['handle_within_10']:.1f}% |")
     if along:

@@ -88,7 +88,8 @@ PARTS = ("crop", "stage1", "points", "stage2", "rotation", "total")
 GRAPHS, OUTSIDE, OUTSIDE_SHARE = "graphs", "outside_graphs", "outside_graphs_share"
 # The seconds inside each stage's graph alone (the stage parts of FrameEstimate.timings include
 # the NumPy work around the call): what the multiply-add rates are computed over.
-GRAPH_STAGES = {"stage1": "graph_stage1", "stage2": "graph_stage2"}
+# The handle graph runs only where the model folder has one (for the 6-instance frame's tableware).
+GRAPH_STAGES = {"stage1": "graph_stage1", "stage2": "graph_stage2", "handle": "graph_handle"}
 PIPELINES = ("onnxruntime-fp32", "onnxruntime-int8", "openvino-fp32", "openvino-bf16", "openvino-int8",
              "torch-fp32", "torch-bf16")
 REFERENCE = "onnxruntime-fp32"
@@ -200,14 +201,18 @@ class TorchModels:
 
         from export.nets import STAGE1_OUTPUTS, STAGE2_OUTPUTS
 
-        self._torch, self._bf16 = torch, bf16
+        self._torch, self._bf16, self._onnx = torch, bf16, onnx_models
         self.manifest, self.model_dir = onnx_models.manifest, onnx_models.model_dir
         self.providers, self.precision = ("torch-eager",), "bf16" if bf16 else "fp32"
         self.backend, self.device = "torch", "cpu"
-        self.stages = {s: {"graph": "torch eager", "precision": self.precision} for s in ("stage1", "stage2")}
+        # The small handle graph (no torch net here) stays onnxruntime's, in every pipeline.
+        self.stages = {**onnx_models.stages,
+                       **{s: {"graph": "torch eager", "precision": self.precision} for s in ("stage1", "stage2")}}
         self._nets = {"stage1": (stage1.eval(), STAGE1_OUTPUTS), "stage2": (stage2.eval(), STAGE2_OUTPUTS)}
 
     def run(self, stage: str, feeds: Mapping[str, np.ndarray], chunk: int) -> dict[str, np.ndarray]:
+        if stage not in self._nets:
+            return self._onnx.run(stage, feeds, chunk)
         torch = self._torch
         net, names = self._nets[stage]
         order = ("rgb", "depth") if stage == "stage1" else ("points", "xyz", "category")

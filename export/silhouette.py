@@ -16,6 +16,7 @@ manifest (``handle`` entry), which makes the runtime take the tableware's x from
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import math
 import shlex
@@ -414,7 +415,7 @@ def add_to_models(model_dir: Path, run_dir: Path, categories: Sequence[str] = ("
     import torch
 
     from export.nets.silhouette import SILHOUETTE_INPUTS, SILHOUETTE_OUTPUTS, VIEW_FEATURES
-    from export.to_onnx import _export_graph, _stamp, portable_provenance
+    from export.to_onnx import _export_graph, _git_commit, _stamp, portable_provenance
     from transnet_infer.models import HANDLE_ENTRY, MANIFEST_NAME, load_manifest
 
     manifest = load_manifest(model_dir)
@@ -426,6 +427,8 @@ def add_to_models(model_dir: Path, run_dir: Path, categories: Sequence[str] = ("
         raise InputError("min_confidence", f"must be in [0, 1], got {min_confidence}")
     net, settings = load_net(run_dir)
     v = settings["view"]
+    with np.load(run_dir / DATA_FILE) as f:
+        data = json.loads(str(f["settings"]))["data"]
     if not 0 <= window < v["bins"] // 2:
         raise InputError("window", f"must be in [0, {v['bins'] // 2}), got {window}")
     s = v["size"]
@@ -441,8 +444,11 @@ def add_to_models(model_dir: Path, run_dir: Path, categories: Sequence[str] = ("
     entry.update({
         "file": HANDLE_FILE, "categories": list(categories), "fill": v["fill"], "supersample": v["supersample"],
         "length_scale": v["length_scale"], "window": window, "min_confidence": min_confidence,
-        "provenance": portable_provenance({"command": command, "train": settings["train"], "view": v,
-                                           "torch_version": torch.__version__.split("+")[0]}, run_dir),
+        "provenance": portable_provenance({"command": command, "data": data, "train": settings["train"], "view": v,
+                                           "torch_version": torch.__version__.split("+")[0],
+                                           "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(
+                                               timespec="seconds"),
+                                           "git_commit": _git_commit()}, run_dir),
     })
     raw = dict(manifest.raw)
     raw[HANDLE_ENTRY] = entry

@@ -140,6 +140,7 @@ def test_run_trains_exports_and_the_runtime_uses_it(tmp_path, capsys):
     assert set(table) == {"val_wide", "val_rendered"} and table["val_wide"]["0"]["kept"] == 100.0
     m = load_manifest(models)
     assert m.handle.categories == ("tableware",) and m.handle.size == S.ViewSettings().size
+    assert m.raw["handle"]["provenance"]["data"]["train_meshes"] == 4
     # Provenance ships with the models: no path of this machine in it.
     assert str(tmp_path) not in json.dumps(m.raw["handle"])
     # The exported graph computes what the trained net computes.
