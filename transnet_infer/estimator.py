@@ -360,7 +360,7 @@ class Estimator:
             if finite[i] and r.category.x_axis == "footprint":
                 R[i] = _x_from_footprint(R[i], xyz[i])
         if self.manifest.handle is not None:
-            R = self._x_from_silhouette(R, keep, finite, priors + out2["t_res"], K)
+            R, x_conf = self._x_from_silhouette(R, x_conf, keep, finite, priors + out2["t_res"], K)
         estimates = []
         for i, r in enumerate(keep):
             if not finite[i]:
@@ -376,10 +376,11 @@ class Estimator:
         timings["rotation"] = time.perf_counter() - t0
         return estimates, skipped
 
-    def _x_from_silhouette(self, R: np.ndarray, keep: list[_Request], finite: np.ndarray, t: np.ndarray,
-                           K: np.ndarray) -> np.ndarray:
-        """R with x read from the upright silhouette by the handle graph (z kept exactly), for the
-        instances that kept an outline and whose reading is at least the manifest's confidence."""
+    def _x_from_silhouette(self, R: np.ndarray, x_conf: np.ndarray, keep: list[_Request], finite: np.ndarray,
+                           t: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(R, x_conf) with x read from the upright silhouette by the handle graph (z kept exactly)
+        and its confidence the reading's, for the instances that kept an outline and whose reading
+        is at least the manifest's ``min_confidence``."""
         h = self.manifest.handle
         views, numbers, frames, which = [], [], [], []
         for i, r in enumerate(keep):
@@ -393,16 +394,17 @@ class Estimator:
             frames.append(frame)
             which.append(i)
         if not which:
-            return R
+            return R, x_conf
         logits = self._models.run("handle", {"mask": np.stack(views)[:, None],
                                              "view": np.asarray(numbers, dtype=np.float32)},
                                   self.chunk_size)["azimuth_logits"]
-        R = R.copy()
+        R, x_conf = R.copy(), x_conf.copy()
         for i, frame, row in zip(which, frames, logits, strict=True):
             phi, confidence = silhouette.read_azimuth(row, h.window)
             if confidence >= h.min_confidence:
                 R[i] = rotation.rotation_from_axes(R[i][:, 2], silhouette.axis_at(phi, frame), 1.0, 0.0)
-        return R
+                x_conf[i] = confidence
+        return R, x_conf
 
     def _category(self, key: Any, argument: str) -> Category:
         try:

@@ -38,7 +38,9 @@ class InstanceEstimate:
     score : float
         The detection score given with the mask (1.0 when none was given).
     z_confidence, x_confidence : float
-        The network's confidences in its z and x axes, in (0, 1). Axial categories ignore x.
+        The network's confidences in its z and x axes, in (0, 1). Axial categories ignore x. Where
+        the x axis was read from the silhouette (the handle graph, docs/SPEC.md §2.8),
+        ``x_confidence`` is that reading's: the probability of the azimuth bins it averaged.
     corners : (8, 3) ndarray
         Box corners in the camera frame (order of ``CORNER_SIGNS``).
     """

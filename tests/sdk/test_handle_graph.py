@@ -120,6 +120,11 @@ def test_tableware_x_takes_the_graphs_azimuth_and_nothing_else_moves(with_handle
     expected = silhouette.axis_at(2 * math.pi * PEAK_BIN / BINS, frame_)
     np.testing.assert_allclose(e.R[:, 0], expected, atol=1e-6)
     assert not np.allclose(p.R[:, 0], expected, atol=1e-2)
+    # Its confidence: the probability of the five bins read (float64, from the logits alone).
+    b = 4.0 * np.cos(silhouette.bin_centres(BINS) - silhouette.bin_centres(BINS)[PEAK_BIN])
+    p_bins = np.exp(b - b.max()) / np.exp(b - b.max()).sum()
+    assert e.x_confidence == pytest.approx(p_bins[PEAK_BIN - 2 : PEAK_BIN + 3].sum(), rel=1e-5)
+    assert after[7].x_confidence == before[7].x_confidence
 
 
 def test_below_min_confidence_the_network_x_is_kept(tmp_path, frame):
@@ -162,3 +167,14 @@ def test_a_handle_graph_of_another_view_size_is_refused(with_handle):
     edit_manifest(with_handle, lambda d: d["handle"].update(sha256=sha256_file(with_handle / "handle.onnx")))
     with pytest.raises(ModelError, match="shape"):
         ModelSet(with_handle)
+
+
+def test_info_lists_the_handle_graph_and_where_each_x_comes_from(with_handle, capsys):
+    from transnet_infer.cli.info import run_info
+
+    assert run_info(with_handle, None) == 0
+    text = capsys.readouterr().out
+    assert "handle.onnx" in text and "ok" in text.split("handle.onnx")[1].splitlines()[0]
+    assert "tableware" in text and "x from the silhouette" in text.split("tableware")[1].splitlines()[0]
+    assert "x from the footprint" in text.split("container")[1].splitlines()[0]
+    assert "handle handle.onnx in fp32" in text

@@ -93,7 +93,9 @@ def gather(
         "num_points": manifest.num_points,
         "crop_scale": manifest.crop_scale,
         "depth_norm": dict(manifest.depth_norm.__dict__),
-        "categories": [{"id": c.id, "name": c.name, "symmetry": c.symmetry, "mean_size": list(c.mean_size)}
+        "categories": [{"id": c.id, "name": c.name, "symmetry": c.symmetry, "mean_size": list(c.mean_size),
+                        "x_axis": "silhouette" if manifest.handle and c.name in manifest.handle.categories
+                        else c.x_axis}
                        for c in manifest.categories],
         "provenance": dict(manifest.provenance),
     }
@@ -128,7 +130,8 @@ def _text(info: dict[str, Any]) -> str:
                      f"{m['depth_norm']['range_max']} m")
         for c in m["categories"]:
             size = " x ".join(f"{s:.3f}" for s in c["mean_size"])
-            lines.append(f"  {c['id']} {c['name']:<10} {c['symmetry']:<9} mean size {size} m")
+            x = f", x from the {c['x_axis']}" if c["x_axis"] != "network" else ""
+            lines.append(f"  {c['id']} {c['name']:<10} {c['symmetry']:<9} mean size {size} m{x}")
         p = m["provenance"]
         lines.append("  provenance: " + ", ".join(f"{k}={p[k]}" for k in ("trained", "data_seed", "data") if k in p))
         if "command" in p:
