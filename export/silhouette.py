@@ -400,16 +400,32 @@ def evaluate(run_dir: Path, window: int, thresholds: Sequence[float] = (0.0, 0.3
 # ---------------------------------------------------------------- export
 
 
+def handle_side_offset(ranges: shapes.TablewareRanges = shapes.DEFAULT_TABLEWARE, meshes: int = 2000,
+                       seed: int = 0) -> float:
+    """The mean distance (m), along x, from a tableware body's axis to the centre of its box.
+
+    Stage 2 is trained on meshes of the rendered sets' family and cannot tell which side the
+    handle is on, so its centre lies near the body's axis (docs/RESULTS.md); with x known, the
+    runtime moves the centre this far along it (the manifest's ``centre_shift``).
+    """
+    total = 0.0
+    for i in range(meshes):
+        v = shapes.merge(shapes.tableware_parts(np.random.default_rng([seed, 4, i]), ranges)).vertices
+        total += (v[:, 0].max() + v[:, 0].min()) / 2
+    return total / meshes
+
+
 HANDLE_FILE = "handle.onnx"
 
 
 def add_to_models(model_dir: Path, run_dir: Path, categories: Sequence[str] = ("tableware",), window: int = 2,
-                  min_confidence: float = 0.0, command: str = "") -> Path:
+                  min_confidence: float = 0.0, centre_shift: float | None = None, command: str = "") -> Path:
     """Export ``RUN/handle.pt`` as ``handle.onnx`` into a model folder and name it in the manifest.
 
     The graph's metadata repeats the folder's manifest facts (as stage 1's and stage 2's do); the
     manifest's ``handle`` entry carries what the runtime needs to feed and read it. The manifest
-    is replaced last, atomically; the other graphs are not touched.
+    is replaced last, atomically; the other graphs are not touched. ``centre_shift`` None:
+    ``handle_side_offset()`` of the rendered sets' family.
     """
     import onnx
     import torch
@@ -444,6 +460,7 @@ def add_to_models(model_dir: Path, run_dir: Path, categories: Sequence[str] = ("
     entry.update({
         "file": HANDLE_FILE, "categories": list(categories), "fill": v["fill"], "supersample": v["supersample"],
         "length_scale": v["length_scale"], "window": window, "min_confidence": min_confidence,
+        "centre_shift": round(handle_side_offset() if centre_shift is None else float(centre_shift), 6),
         "provenance": portable_provenance({"command": command, "data": data, "train": settings["train"], "view": v,
                                            "torch_version": torch.__version__.split("+")[0],
                                            "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(
@@ -483,6 +500,9 @@ def _parse_args(argv: Sequence[str]) -> argparse.Namespace:
     parser.add_argument("--window", type=int, default=2, help="bins each side of the best one that are averaged")
     parser.add_argument("--min-confidence", type=float, default=0.0,
                         help="below this the runtime keeps stage 2's x (the probability within the window)")
+    parser.add_argument("--centre-shift", type=float, default=None,
+                        help="metres the centre moves along the x read (default: the mean body-axis-to-box-centre "
+                             "distance of the rendered sets' tableware)")
     return parser.parse_args(argv)
 
 
@@ -510,7 +530,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.step in ("add", "run") and args.models is not None:
             command = shlex.join(["python", "-m", "export.silhouette", *argv])
             path = add_to_models(args.models, args.run_dir, window=args.window,
-                                 min_confidence=args.min_confidence, command=command)
+                                 min_confidence=args.min_confidence, centre_shift=args.centre_shift, command=command)
             print(f"wrote {path}")
         elif args.step == "add":
             raise InputError("--models", "add needs the model folder to write into")

@@ -359,14 +359,19 @@ class Estimator:
         for i, r in enumerate(keep):
             if finite[i] and r.category.x_axis == "footprint":
                 R[i] = _x_from_footprint(R[i], xyz[i])
+        read = np.zeros(len(keep), dtype=bool)
         if self.manifest.handle is not None:
-            R, x_conf = self._x_from_silhouette(R, x_conf, keep, finite, priors + out2["t_res"], K)
+            R, x_conf, read = self._x_from_silhouette(R, x_conf, keep, finite, priors + out2["t_res"], K)
         estimates = []
         for i, r in enumerate(keep):
             if not finite[i]:
                 skipped.append(SkippedInstance(r.object_id, r.category.name, "the network returned non-finite values"))
                 continue
             t = priors[i] + out2["t_res"][i].astype(np.float64)
+            if read[i]:
+                # Stage 2 cannot tell the handle's side, so its centre sits near the body's axis;
+                # the box's centre is toward the handle.
+                t = t + self.manifest.handle.centre_shift * R[i][:, 0]
             size = np.maximum(np.asarray(r.category.mean_size) + out2["s_res"][i], MIN_SIZE_M)
             if upright[i]:
                 t, size = _rested(t, size, planes[i], r.category.rest_weight)
@@ -377,10 +382,10 @@ class Estimator:
         return estimates, skipped
 
     def _x_from_silhouette(self, R: np.ndarray, x_conf: np.ndarray, keep: list[_Request], finite: np.ndarray,
-                           t: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(R, x_conf) with x read from the upright silhouette by the handle graph (z kept exactly)
-        and its confidence the reading's, for the instances that kept an outline and whose reading
-        is at least the manifest's ``min_confidence``."""
+                           t: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(R, x_conf, read) with x read from the upright silhouette by the handle graph (z kept
+        exactly) and its confidence the reading's, for the instances that kept an outline and whose
+        reading is at least the manifest's ``min_confidence``; ``read`` marks them."""
         h = self.manifest.handle
         views, numbers, frames, which = [], [], [], []
         for i, r in enumerate(keep):
@@ -393,8 +398,9 @@ class Estimator:
             numbers.append([np.sin(frame.elevation), got[1] * np.linalg.norm(t[i]) / h.length_scale])
             frames.append(frame)
             which.append(i)
+        read = np.zeros(len(keep), dtype=bool)
         if not which:
-            return R, x_conf
+            return R, x_conf, read
         logits = self._models.run("handle", {"mask": np.stack(views)[:, None],
                                              "view": np.asarray(numbers, dtype=np.float32)},
                                   self.chunk_size)["azimuth_logits"]
@@ -404,7 +410,8 @@ class Estimator:
             if confidence >= h.min_confidence:
                 R[i] = rotation.rotation_from_axes(R[i][:, 2], silhouette.axis_at(phi, frame), 1.0, 0.0)
                 x_conf[i] = confidence
-        return R, x_conf
+                read[i] = True
+        return R, x_conf, read
 
     def _category(self, key: Any, argument: str) -> Category:
         try:

@@ -107,7 +107,7 @@ class HandleSpec:
     and the view's half-side over ``length_scale`` metres; it gives ``azimuth_logits`` (n, bins).
     The azimuth is read over ``window`` bins each side of the best, and taken for the x axis of
     the instances of ``categories`` where the probability in that window is ``min_confidence``
-    or more.
+    or more; their centres then move ``centre_shift`` metres along that x (docs/SPEC.md §2.8).
     """
 
     graph: GraphSpec
@@ -119,6 +119,7 @@ class HandleSpec:
     length_scale: float
     window: int
     min_confidence: float
+    centre_shift: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -342,8 +343,11 @@ def _parse_handle(h: Mapping[str, Any], source: object, categories: tuple[Catego
     min_confidence = get.float_("min_confidence", minimum=0.0)
     if min_confidence > 1.0:
         raise get._bad("min_confidence", "a number in [0, 1]")
+    shift = h.get("centre_shift", 0.0)
+    if not is_number(shift) or not abs(shift) <= 0.1:
+        raise get._bad("centre_shift", "a number of metres in [-0.1, 0.1]")
     return HandleSpec(graph, tuple(names), mask[2], logits[1], fill, get.int_("supersample", minimum=1),
-                      length_scale, window, min_confidence)
+                      length_scale, window, min_confidence, float(shift))
 
 
 def default_model_dir() -> Path:

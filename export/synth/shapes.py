@@ -365,6 +365,11 @@ DEFAULT_TABLEWARE = TablewareRanges()
 
 def tableware(rng: np.random.Generator, ranges: TablewareRanges = DEFAULT_TABLEWARE) -> Mesh:
     """Handled tableware with no rotational symmetry: mugs, and jugs with a spout (handle at +x)."""
+    return box_centred(merge(tableware_parts(rng, ranges)))
+
+
+def tableware_parts(rng: np.random.Generator, ranges: TablewareRanges = DEFAULT_TABLEWARE) -> tuple[Mesh, Mesh]:
+    """The body (its axis on z) and the handle of ``tableware``, before the box is centred."""
     r = ranges
     is_jug = rng.random() < r.jug_p
     Rb = rng.uniform(*r.radius)
@@ -390,7 +395,7 @@ def tableware(rng: np.random.Generator, ranges: TablewareRanges = DEFAULT_TABLEW
     r1, r2 = np.interp([z1, z2], outer[:, 1], outer[:, 0]) - 0.75 * wall
     radii = (rng.uniform(*r.tube), rng.uniform(*r.tube_width))
     grip = handle((r1, z1), (r2, z2), rng.uniform(*r.reach), radii)
-    return box_centred(merge([body, grip]))
+    return body, grip
 
 
 #: One generator per category name of docs/SPEC.md §2.1.

@@ -70,6 +70,13 @@ def add_handle(folder: Path, **entry) -> Path:
     return folder
 
 
+def without_handle(folder: Path) -> Path:
+    """The folder with no handle entry (the bundled models have one)."""
+    edit_manifest(folder, lambda d: d.pop("handle", None))
+    (folder / "handle.onnx").unlink(missing_ok=True)
+    return folder
+
+
 @pytest.fixture()
 def with_handle(tmp_path) -> Path:
     return add_handle(copy_models(tmp_path / "models"))
@@ -105,7 +112,8 @@ def test_the_handle_graph_is_loaded_and_listed(with_handle):
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_tableware_x_takes_the_graphs_azimuth_and_nothing_else_moves(with_handle, tmp_path, frame, backend):
     rgb, depth, label = frame
-    plain = Estimator(copy_models(tmp_path / "plain"), backend=backend).estimate(rgb, depth, K, label, CATEGORIES)
+    plain_est = Estimator(without_handle(copy_models(tmp_path / "plain")), backend=backend)
+    plain = plain_est.estimate(rgb, depth, K, label, CATEGORIES)
     got = Estimator(with_handle, backend=backend).estimate(rgb, depth, K, label, CATEGORIES)
     before, after = {e.object_id: e for e in plain.instances}, {e.object_id: e for e in got.instances}
     # The container is not the graph's: unchanged.
@@ -129,12 +137,25 @@ def test_tableware_x_takes_the_graphs_azimuth_and_nothing_else_moves(with_handle
 
 def test_below_min_confidence_the_network_x_is_kept(tmp_path, frame):
     rgb, depth, label = frame
-    plain = Estimator(copy_models(tmp_path / "plain")).estimate(rgb, depth, K, label, CATEGORIES)
+    plain = Estimator(without_handle(copy_models(tmp_path / "plain"))).estimate(rgb, depth, K, label, CATEGORIES)
     # The window holds well under all of the probability of this flat-ish peak.
     folder = add_handle(copy_models(tmp_path / "models"), min_confidence=0.999)
     got = Estimator(folder).estimate(rgb, depth, K, label, CATEGORIES)
     for a, b in zip(plain.instances, got.instances, strict=True):
         np.testing.assert_array_equal(a.R, b.R)
+
+
+def test_the_centre_moves_along_the_x_read(tmp_path, frame):
+    # Without the support plane nothing else moves t: the shift is all of the difference.
+    rgb, depth, label = frame
+    plain = add_handle(copy_models(tmp_path / "plain"))
+    shifted = add_handle(copy_models(tmp_path / "shifted"), centre_shift=0.02)
+    a = Estimator(plain, upright_within=None).estimate(rgb, depth, K, label, CATEGORIES)
+    b = Estimator(shifted, upright_within=None).estimate(rgb, depth, K, label, CATEGORIES)
+    ea, eb = {e.object_id: e for e in a.instances}, {e.object_id: e for e in b.instances}
+    np.testing.assert_array_equal(ea[3].R, eb[3].R)
+    np.testing.assert_allclose(eb[3].t - ea[3].t, 0.02 * eb[3].R[:, 0], atol=1e-12)
+    np.testing.assert_array_equal(ea[7].t, eb[7].t)
 
 
 @pytest.mark.parametrize("edit, message", [
@@ -145,6 +166,8 @@ def test_below_min_confidence_the_network_x_is_kept(tmp_path, frame):
     (lambda h: h.update(length_scale=0.0), "handle.length_scale"),
     (lambda h: h.update(min_confidence=1.5), "handle.min_confidence"),
     (lambda h: h.update(supersample=0), "handle.supersample"),
+    (lambda h: h.update(centre_shift=0.5), "handle.centre_shift"),
+    (lambda h: h.update(centre_shift="1cm"), "handle.centre_shift"),
     (lambda h: h["inputs"].update(view=[-1, 3]), "'handle' must take mask"),
     (lambda h: h.pop("fill"), "'handle.fill' is missing"),
 ])

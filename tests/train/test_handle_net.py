@@ -123,6 +123,19 @@ def test_soft_labels_against_a_float64_reference():
     assert got[3, 0] > got[3, 1] and got[3, 35] > got[3, 34]
 
 
+def test_handle_side_offset_against_the_parts_extents():
+    # A body of revolution spans [-r, r] about its axis; the box reaches further only on the
+    # handle's side, so its centre is half the handle's overhang from the axis.
+    ref = []
+    for i in range(5):
+        body, grip = shapes.tableware_parts(np.random.default_rng([0, 4, i]))
+        r = np.abs(body.vertices[:, 0]).max()
+        assert body.vertices[:, 0].min() == pytest.approx(-r, abs=1e-9)
+        ref.append(max(grip.vertices[:, 0].max() - r, 0.0) / 2)
+    assert S.handle_side_offset(meshes=5) == pytest.approx(np.mean(ref), abs=1e-12)
+    assert 0.005 < S.handle_side_offset(meshes=5) < 0.03
+
+
 def test_the_net_checks_its_arguments():
     with pytest.raises(InputError, match="size"):
         SilhouetteNet(size=40)
@@ -133,7 +146,7 @@ def test_the_net_checks_its_arguments():
 def test_run_trains_exports_and_the_runtime_uses_it(tmp_path, capsys):
     run, models = tmp_path / "run", copy_models(tmp_path / "models")
     args = ["run", "--run-dir", str(run), "--models", str(models), "--train-meshes", "4", "--train-views", "8",
-            "--val-meshes", "2", "--val-views", "4", "--epochs", "2", "--batch-size", "8"]
+            "--val-meshes", "2", "--val-views", "4", "--epochs", "2", "--batch-size", "8", "--centre-shift", "0.01"]
     assert S.main(args) == 0
     printed = capsys.readouterr().out
     table = json.loads(printed[printed.index("{") : printed.rindex("}") + 1])
@@ -141,6 +154,7 @@ def test_run_trains_exports_and_the_runtime_uses_it(tmp_path, capsys):
     m = load_manifest(models)
     assert m.handle.categories == ("tableware",) and m.handle.size == S.ViewSettings().size
     assert m.raw["handle"]["provenance"]["data"]["train_meshes"] == 4
+    assert m.handle.centre_shift == 0.01
     # Provenance ships with the models: no path of this machine in it.
     assert str(tmp_path) not in json.dumps(m.raw["handle"])
     # The exported graph computes what the trained net computes.
