@@ -302,7 +302,7 @@ def train(run_dir: Path, settings: TrainSettings, view: ViewSettings, max_minute
     import torch
 
     from export.nets.silhouette import SilhouetteNet
-    from export.train.loop import Budget, LoopSpec, StopFlag, run_loop
+    from export.train.loop import Budget, LoopSpec, StopFlag, run_loop, warmup_cosine
 
     data = _sets(run_dir / DATA_FILE)["train"]
     n = len(data["azimuth"])
@@ -311,13 +311,7 @@ def train(run_dir: Path, settings: TrainSettings, view: ViewSettings, max_minute
     opt = torch.optim.AdamW(net.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
     total = settings.epochs * (n // settings.batch_size)
     warm = max(1, round(settings.warmup * total))
-
-    def factor(step: int) -> float:
-        if step < warm:
-            return (step + 1) / warm
-        return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warm) / max(1, total - warm))))
-
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: warmup_cosine(step, total, warm))
 
     def make_batch(epoch: int, items: np.ndarray):
         flip = np.random.default_rng([settings.seed, epoch, int(items[0]), 7]).random(len(items)) < 0.5

@@ -42,7 +42,7 @@ def test_default_is_onnxruntime_fp32_and_never_imports_openvino():
         "print(e.backend, e.precision, 'openvino' in sys.modules, sorted(e.stages))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
-    assert out == ["onnxruntime", "fp32", "False", "['stage1',", "'stage2']"]
+    assert out == ["onnxruntime", "fp32", "False", "['handle',", "'stage1',", "'stage2']"]
 
 
 def test_onnxruntime_pool_threads_never_spin():
@@ -99,7 +99,8 @@ def test_the_hashed_bytes_are_the_compiled_bytes(backend, monkeypatch):
     monkeypatch.setattr(backends, "compile_graph", recording)
     ms = ModelSet(backend=backend)
     assert dict(seen) == {ms.manifest.stage1.file: ms.manifest.stage1.sha256,
-                          ms.manifest.stage2.file: ms.manifest.stage2.sha256}
+                          ms.manifest.stage2.file: ms.manifest.stage2.sha256,
+                          ms.manifest.handle.graph.file: ms.manifest.handle.graph.sha256}
 
 
 @pytest.mark.parametrize("runtime", RUNTIMES[1:])

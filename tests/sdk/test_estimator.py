@@ -699,9 +699,12 @@ def test_a_footprint_category_takes_x_from_its_points_and_keeps_the_networks_z(f
     monkeypatch.setattr(Manifest, "category", lambda self, key: dataclasses.replace(real(self, key), x_axis="network"))
     again = est.estimate(rgb, depth, K, label, {5: "container"}).instances[0]
     np.testing.assert_allclose(again.R, network, atol=1e-12)
-    # Another category of the same frame is the network's alone.
+    # Another category of the same frame keeps the network's z and takes no footprint: its x is
+    # the handle graph's (tests/sdk/test_handle_graph.py), which runs after stage 2.
     monkeypatch.setattr(Manifest, "category", real)
     mug = est.estimate(rgb, depth, K, label, {5: "tableware"}).instances[0]
-    _, _, out = calls[-1]
-    np.testing.assert_allclose(mug.R, rotation_from_axes(out["z_axis"][0], out["x_axis"][0], float(out["z_conf"][0, 0]),
-                                                         float(out["x_conf"][0, 0])), atol=1e-12)
+    (stage, _, out), (last, _, _) = calls[-2], calls[-1]
+    assert (stage, last) == ("stage2", "handle")
+    network = rotation_from_axes(out["z_axis"][0], out["x_axis"][0], float(out["z_conf"][0, 0]),
+                                 float(out["x_conf"][0, 0]))
+    np.testing.assert_allclose(mug.R[:, 2], network[:, 2], atol=1e-12)

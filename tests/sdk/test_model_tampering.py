@@ -40,8 +40,9 @@ def backend(request) -> str:
 def rehash(folder: Path) -> None:
     """Make the manifest's hashes match the graphs again: only the content checks are left."""
     def update(d):
-        for stage in ("stage1", "stage2"):
-            d[stage]["sha256"] = sha256_file(folder / d[stage]["file"])
+        for stage in ("stage1", "stage2", "handle"):
+            if stage in d:
+                d[stage]["sha256"] = sha256_file(folder / d[stage]["file"])
 
     edit_manifest(folder, update)
 
@@ -115,7 +116,7 @@ def test_point_features_reordered_everywhere(backend, models):
     """A manifest and graphs that agree on another feature order are refused by the runtime."""
     order = ["r", "g", "b", "depth", "rx", "ry", "rz", "nx", "ny", "nz"]
     edit_manifest(models, lambda d: d.update(point_features=order))
-    for stage in ("stage1", "stage2"):
+    for stage in ("stage1", "stage2", "handle"):
         _rewrite_metadata(models / f"{stage}.onnx", lambda p: p.update({METADATA_MANIFEST_KEY: json.dumps(
             {**json.loads(p[METADATA_MANIFEST_KEY]), "point_features": order})}))
     rehash(models)
