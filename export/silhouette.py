@@ -32,6 +32,7 @@ import numpy as np
 from export.synth import shapes
 from export.synth.scene import look_at, rotation_axis_angle, rotation_z
 from transnet_infer.errors import InputError, TransNetError
+from transnet_infer.geometry import project
 from transnet_infer.pipeline import silhouette
 
 # The rendered sets' tableware, widened in every direction: the shipped net must carry over to
@@ -87,7 +88,7 @@ def rasterize(mesh: shapes.Mesh, R: np.ndarray, centre: np.ndarray, K: np.ndarra
     p = (mesh.vertices - centre) @ R
     if not (p[:, 2] > 0.01).all():
         return None
-    uv = p[:, :2] / p[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    uv = np.stack(project(K, p), axis=1)
     lo = np.maximum(np.floor(uv.min(axis=0)).astype(int), 0)
     hi = np.minimum(np.ceil(uv.max(axis=0)).astype(int) + 1, [width, height])
     if (hi <= lo).any():
@@ -136,9 +137,9 @@ def sample_view(rng: np.random.Generator, mesh: shapes.Mesh, s: ViewSettings
     width, height = s.frames[int(rng.integers(len(s.frames)))]
     f = rng.uniform(*s.focal) * width / 640
     K = np.array([[f, 0, width / 2 + rng.normal(0, 5)], [0, f, height / 2 + rng.normal(0, 5)], [0, 0, 1]])
-    t = view.R_wc.T @ -view.C
-    px = K @ t
-    if not (0 <= px[0] / px[2] < width and 0 <= px[1] / px[2] < height):
+    R_obj, t = view.world_to_camera(turn, np.zeros(3))
+    u, v = project(K, t)
+    if not (0 <= u < width and 0 <= v < height):
         return None
     drawn = rasterize(obj, view.R_wc, view.C, K, width, height)
     if drawn is None or drawn[0].sum() < s.min_pixels:
@@ -154,9 +155,9 @@ def sample_view(rng: np.random.Generator, mesh: shapes.Mesh, s: ViewSettings
     ray = t / np.linalg.norm(t)
     across = rng.normal(0, s.t_across_sd, 3)
     t_est = t + ray * rng.normal(0, s.t_along_sd) + across - (across @ ray) * ray
-    tilt_axis = np.cross(view.R_wc.T @ [0, 0, 1.0], rng.normal(size=3))
+    tilt_axis = np.cross(R_obj[:, 2], rng.normal(size=3))
     z_sd = s.z_loose_sd if rng.random() < s.z_loose_p else s.z_sd
-    z_est = rotation_axis_angle(tilt_axis, np.radians(rng.normal(0, z_sd))) @ (view.R_wc.T @ [0, 0, 1.0])
+    z_est = rotation_axis_angle(tilt_axis, np.radians(rng.normal(0, z_sd))) @ R_obj[:, 2]
     frame = silhouette.view_frame(t_est, z_est)
     if frame is None:
         return None
@@ -164,7 +165,7 @@ def sample_view(rng: np.random.Generator, mesh: shapes.Mesh, s: ViewSettings
     if upright is None:
         return None
     patch, half = upright
-    x = view.R_wc.T @ turn[:, 0]
+    x = R_obj[:, 0]
     numbers = np.array([np.sin(frame.elevation), half * np.linalg.norm(t_est) / s.length_scale], np.float32)
     return patch.astype(np.float32), numbers, silhouette.azimuth(x - (x @ z_est) * z_est, frame)
 

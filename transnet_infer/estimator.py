@@ -359,15 +359,16 @@ class Estimator:
         for i, r in enumerate(keep):
             if finite[i] and r.category.x_axis == "footprint":
                 R[i] = _x_from_footprint(R[i], xyz[i])
+        t_net = priors + out2["t_res"].astype(np.float64)
         read = np.zeros(len(keep), dtype=bool)
         if self.manifest.handle is not None:
-            R, x_conf, read = self._x_from_silhouette(R, x_conf, keep, finite, priors + out2["t_res"], K)
+            R, x_conf, read = self._x_from_silhouette(R, x_conf, keep, finite, t_net, K)
         estimates = []
         for i, r in enumerate(keep):
             if not finite[i]:
                 skipped.append(SkippedInstance(r.object_id, r.category.name, "the network returned non-finite values"))
                 continue
-            t = priors[i] + out2["t_res"][i].astype(np.float64)
+            t = t_net[i]
             if read[i]:
                 # Stage 2 cannot tell the handle's side, so its centre sits near the body's axis;
                 # the box's centre is toward the handle.

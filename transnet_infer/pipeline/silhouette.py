@@ -28,14 +28,18 @@ class ViewFrame:
 
     ``rotation``'s columns are the virtual camera's axes: x (right; horizontal, i.e. perpendicular
     to z), y (down in the view: z points up in it) and its optical axis (toward the centre).
-    ``forward`` is the horizontal direction away from the camera, ``side`` is ``rotation[:, 0]``,
-    and ``elevation`` (radians) how far the view looks down on the object (negative from below).
+    ``forward`` is the horizontal direction away from the camera, and ``elevation`` (radians) how
+    far the view looks down on the object (negative from below).
     """
 
     rotation: np.ndarray
     forward: np.ndarray
-    side: np.ndarray
     elevation: float
+
+    @property
+    def side(self) -> np.ndarray:
+        """The view's right: horizontal, a quarter turn about z from ``forward``."""
+        return self.rotation[:, 0]
 
 
 def view_frame(t, z) -> ViewFrame | None:
@@ -65,7 +69,7 @@ def view_frame(t, z) -> ViewFrame | None:
     side = np.cross(-up, c)
     forward = c - (c @ zh) * zh
     forward /= np.linalg.norm(forward)
-    return ViewFrame(np.stack([side, -up, c], axis=1), forward, side, float(np.arcsin(np.clip(-(c @ zh), -1, 1))))
+    return ViewFrame(np.stack([side, -up, c], axis=1), forward, float(np.arcsin(np.clip(-(c @ zh), -1, 1))))
 
 
 def azimuth(x, frame: ViewFrame) -> float:
