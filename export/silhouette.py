@@ -1,22 +1,24 @@
 """The handle net's data, training and export (docs/TRAINING.md, "The handle net").
 
-The tableware's handle is in its mask's outline, which needs no renderer: the masks are drawn
-here from procedural meshes (a wider variety than the rendered sets', ``WIDE_TABLEWARE``) seen by
-random cameras, put through the runtime's own upright view, and labelled with the azimuth of the
-mesh's x in it. Each step resumes; one command runs them all::
+The tableware's handle and the container's long side are in the mask's outline, which needs no
+renderer: the masks are drawn here from procedural meshes (a wider variety than the rendered
+sets', ``WIDE_TABLEWARE`` and ``_wide_container``) seen by random cameras, put through the
+runtime's own upright view, and labelled with the azimuth of the mesh's x in it (the
+container's up to its sign). Each step resumes; one command runs them all::
 
     python -m export.silhouette run --run-dir RUN [--models models] [--threads 2]
 
 ``data`` writes ``RUN/data.npz`` (the training views and two validation sets: held-out meshes
 of the wide variety and of the rendered sets' own); ``train`` trains ``RUN/train/``; ``evaluate``
 prints the validation table; ``add`` exports the graph into a model folder and names it in its
-manifest (``handle`` entry), which makes the runtime take the tableware's x from it.
+manifest (``handle`` entry), which makes the runtime take those categories' x from it.
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime
+import functools
 import json
 import math
 import shlex
@@ -43,6 +45,9 @@ WIDE_TABLEWARE = shapes.TablewareRanges(
     handle_high=(0.55, 0.94), tube=(0.0025, 0.008), tube_width=(0.004, 0.012), reach=(0.01, 0.042),
 )
 SETS = ("train", "val_wide", "val_rendered")
+# The categories the net serves and the symmetry of their x (the one-hot order of the view vector).
+CATEGORIES = ("tableware", "container")
+SYMMETRY = {"tableware": "none", "container": "two_fold"}
 # The stream of each set's meshes: no two sets share a mesh.
 _SET_STREAM = {"train": 1, "val_wide": 2, "val_rendered": 3}
 DATA_FILE = "data.npz"
@@ -170,9 +175,21 @@ def sample_view(rng: np.random.Generator, mesh: shapes.Mesh, s: ViewSettings
     return patch.astype(np.float32), numbers, silhouette.azimuth(x - (x @ z_est) * z_est, frame)
 
 
-def _mesh(seed: int, name: str, index: int) -> shapes.Mesh:
+def _wide_container(rng: np.random.Generator) -> shapes.Mesh:
+    """A container of the rendered sets' family stretched along each axis, turned a quarter about z
+    where the stretch made y the longer side (x is the long side by definition)."""
+    mesh = shapes.container(rng)
+    v = mesh.vertices * rng.uniform([0.8, 0.8, 0.8], [1.25, 1.25, 1.3])
+    if np.ptp(v[:, 1]) > np.ptp(v[:, 0]):
+        v = v @ rotation_z(np.pi / 2).T
+    return shapes.box_centred(shapes.Mesh(v, mesh.faces))
+
+
+def _mesh(seed: int, name: str, category: str, index: int) -> shapes.Mesh:
+    rng = np.random.default_rng([seed, _SET_STREAM[name], CATEGORIES.index(category), index, 0])
+    if category == "container":
+        return shapes.container(rng) if name == "val_rendered" else _wide_container(rng)
     ranges = shapes.DEFAULT_TABLEWARE if name == "val_rendered" else WIDE_TABLEWARE
-    rng = np.random.default_rng([seed, _SET_STREAM[name], index, 0])
     mesh = shapes.tableware(rng, ranges)
     if name == "val_rendered":
         return mesh
@@ -180,10 +197,11 @@ def _mesh(seed: int, name: str, index: int) -> shapes.Mesh:
     return shapes.Mesh(mesh.vertices * rng.uniform([0.9, 0.9, 0.88], [1.1, 1.1, 1.12]), mesh.faces)
 
 
-def _views_of_mesh(args: tuple[int, str, int, int, ViewSettings]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    seed, name, index, n, s = args
-    mesh = _mesh(seed, name, index)
-    rng = np.random.default_rng([seed, _SET_STREAM[name], index, 1])
+def _views_of_mesh(args: tuple[int, str, str, int, int, ViewSettings]
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    seed, name, category, index, n, s = args
+    mesh = _mesh(seed, name, category, index)
+    rng = np.random.default_rng([seed, _SET_STREAM[name], CATEGORIES.index(category), index, 1])
     masks, numbers, phis = [], [], []
     while len(masks) < n:
         got = sample_view(rng, mesh, s)
@@ -194,35 +212,43 @@ def _views_of_mesh(args: tuple[int, str, int, int, ViewSettings]) -> tuple[np.nd
     return np.stack(masks), np.stack(numbers), np.array(phis, np.float32)
 
 
-def make_set(seed: int, name: str, meshes: int, views: int, s: ViewSettings, workers: int = 1
-             ) -> dict[str, np.ndarray]:
-    """``meshes`` x ``views`` views of set ``name`` (a pure function of its arguments but ``workers``).
+def make_set(seed: int, name: str, meshes: int, views: int, s: ViewSettings, workers: int = 1,
+             categories: Sequence[str] = CATEGORIES) -> dict[str, np.ndarray]:
+    """``meshes`` x ``views`` views of set ``name`` for each of ``categories`` (a pure function of
+    its arguments but ``workers``).
 
     Returns {"mask": (n, S, S) uint8 coverage x 255, "view": (n, 2) float32, "azimuth": (n,) float32,
-    "mesh": (n,) int32 the mesh index}.
+    "category": (n,) int8 the index into ``categories``, "mesh": (n,) int32 the mesh index}.
     """
     if name not in SETS:
         raise InputError("name", f"must be one of {SETS}, got {name!r}")
-    jobs = [(seed, name, i, views, s) for i in range(meshes)]
+    unknown = [c for c in categories if c not in CATEGORIES]
+    if unknown or not categories:
+        raise InputError("categories", f"must be some of {CATEGORIES}, got {list(categories)}")
+    jobs = [(seed, name, c, i, views, s) for c in categories for i in range(meshes)]
     if workers > 1:
         with Pool(workers) as pool:
             parts = pool.map(_views_of_mesh, jobs, chunksize=8)
     else:
         parts = [_views_of_mesh(j) for j in jobs]
+    n = meshes * views
     return {"mask": np.concatenate([p[0] for p in parts]), "view": np.concatenate([p[1] for p in parts]),
             "azimuth": np.concatenate([p[2] for p in parts]),
-            "mesh": np.repeat(np.arange(meshes, dtype=np.int32), views)}
+            "category": np.repeat(np.arange(len(categories), dtype=np.int8), n),
+            "mesh": np.tile(np.repeat(np.arange(meshes, dtype=np.int32), views), len(categories))}
 
 
 @dataclass(frozen=True)
 class DataSettings:
-    """How many meshes and views each set holds, and the seed that draws them all."""
+    """How many meshes and views of each category each set holds, the categories (the order of
+    the view vector's one-hot), and the seed that draws them all."""
 
     seed: int = 0
     train_meshes: int = 3000
     train_views: int = 20
     val_meshes: int = 300
     val_views: int = 10
+    categories: tuple[str, ...] = CATEGORIES
 
 
 def write_data(run_dir: Path, data: DataSettings, view: ViewSettings, workers: int) -> Path:
@@ -237,9 +263,10 @@ def write_data(run_dir: Path, data: DataSettings, view: ViewSettings, workers: i
     arrays = {}
     for name in SETS:
         meshes, views = (data.train_meshes, data.train_views) if name == "train" else (data.val_meshes, data.val_views)
-        got = make_set(data.seed, name, meshes, views, view, workers)
+        got = make_set(data.seed, name, meshes, views, view, workers, data.categories)
         arrays.update({f"{name}/{k}": v for k, v in got.items()})
-        print(f"[export.silhouette] {name}: {len(got['azimuth'])} views of {meshes} meshes", flush=True)
+        print(f"[export.silhouette] {name}: {len(got['azimuth'])} views of {meshes} meshes of each of "
+              f"{', '.join(data.categories)}", flush=True)
     run_dir.mkdir(parents=True, exist_ok=True)
     tmp = run_dir / f".{DATA_FILE}.tmp.npz"
     np.savez(tmp, settings=json.dumps(settings), **arrays)
@@ -268,47 +295,74 @@ class TrainSettings:
     checkpoint_every: int = 200
 
 
-def soft_labels(phi, bins: int, sd_deg: float):
-    """(n, bins) targets: a wrapped Gaussian of ``sd_deg`` around each azimuth, summing to 1."""
+def soft_labels(phi, bins: int, sd_deg: float, two_fold=None):
+    """(n, bins) targets: a wrapped Gaussian of ``sd_deg`` around each azimuth, summing to 1; where
+    ``two_fold`` (a bool per row) is set, half of the mass at the azimuth and half opposite it."""
     import torch
 
     centres = torch.as_tensor(silhouette.bin_centres(bins), dtype=torch.float32)
-    diff = torch.remainder(torch.as_tensor(phi, dtype=torch.float32)[:, None] - centres + math.pi, 2 * math.pi)
-    w = torch.exp(-0.5 * ((diff - math.pi) / math.radians(sd_deg)) ** 2)
-    return w / w.sum(dim=1, keepdim=True)
+    phi = torch.as_tensor(phi, dtype=torch.float32)[:, None]
+
+    def bump(at):
+        diff = torch.remainder(at - centres + math.pi, 2 * math.pi)
+        w = torch.exp(-0.5 * ((diff - math.pi) / math.radians(sd_deg)) ** 2)
+        return w / w.sum(dim=1, keepdim=True)
+
+    target = bump(phi)
+    if two_fold is not None:
+        fold = torch.as_tensor(np.asarray(two_fold, dtype=bool))[:, None]
+        target = torch.where(fold, 0.5 * (target + bump(phi + math.pi)), target)
+    return target
 
 
-def _batch(arrays: Mapping[str, np.ndarray], items: np.ndarray, flip: np.ndarray):
+def view_vector(numbers: np.ndarray, category: np.ndarray, categories: int) -> np.ndarray:
+    """(n, 2 + C) float32: the view's two numbers and the one-hot of the category (none for C = 1)."""
+    if categories <= 1:
+        return np.asarray(numbers, np.float32)
+    return np.concatenate([numbers, np.eye(categories, dtype=np.float32)[category]], axis=1)
+
+
+def _batch(arrays: Mapping[str, np.ndarray], items: np.ndarray, flip: np.ndarray, categories: int):
     """Tensors of ``items``, those with ``flip`` mirrored left to right (their azimuth negated)."""
     import torch
 
     mask = arrays["mask"][items].astype(np.float32) / 255.0
     mask[flip] = mask[flip][:, :, ::-1]
     phi = np.where(flip, -arrays["azimuth"][items], arrays["azimuth"][items])
-    return (torch.from_numpy(np.ascontiguousarray(mask[:, None])), torch.from_numpy(arrays["view"][items]),
+    view = view_vector(arrays["view"][items], arrays["category"][items], categories)
+    return (torch.from_numpy(np.ascontiguousarray(mask[:, None])), torch.from_numpy(view),
             torch.from_numpy(phi.astype(np.float32)))
 
 
 def _sets(path: Path) -> dict[str, dict[str, np.ndarray]]:
     with np.load(path) as f:
-        return {name: {k: f[f"{name}/{k}"] for k in ("mask", "view", "azimuth", "mesh")} for name in SETS}
+        return {name: {k: f[f"{name}/{k}"] for k in ("mask", "view", "azimuth", "category", "mesh")}
+                for name in SETS}
+
+
+def _data_categories(path: Path) -> tuple[str, ...]:
+    with np.load(path) as f:
+        return tuple(json.loads(str(f["settings"]))["data"]["categories"])
 
 
 CHECKPOINT_FILE = "handle.pt"
 CHECKPOINT_FORMAT = "transnet_infer.checkpoint.handle"
 
 
-def train(run_dir: Path, settings: TrainSettings, view: ViewSettings, max_minutes: float | None = None):
-    """Train ``RUN/train/`` (resumable) and write ``RUN/handle.pt`` once it is done."""
+def train(run_dir: Path, settings: TrainSettings, view: ViewSettings, budget=None, stop=None):
+    """Train ``RUN/train/`` (resumable; within ``budget``, a ``loop.Budget``, until ``stop``, a
+    ``loop.StopFlag``, asks) and write ``RUN/handle.pt`` once it is done."""
     import torch
 
     from export.nets.silhouette import SilhouetteNet
     from export.train.loop import Budget, LoopSpec, StopFlag, run_loop, warmup_cosine
 
     data = _sets(run_dir / DATA_FILE)["train"]
+    categories = _data_categories(run_dir / DATA_FILE)
+    two_fold = np.array([SYMMETRY[c] == "two_fold" for c in categories])[data["category"]]
     n = len(data["azimuth"])
     torch.manual_seed(settings.seed)
-    net = SilhouetteNet(view.size, view.bins, settings.width)
+    net = SilhouetteNet(view.size, view.bins, settings.width, len(categories) if len(categories) > 1 else 0)
     opt = torch.optim.AdamW(net.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
     total = settings.epochs * (n // settings.batch_size)
     warm = max(1, round(settings.warmup * total))
@@ -316,19 +370,24 @@ def train(run_dir: Path, settings: TrainSettings, view: ViewSettings, max_minute
 
     def make_batch(epoch: int, items: np.ndarray):
         flip = np.random.default_rng([settings.seed, epoch, int(items[0]), 7]).random(len(items)) < 0.5
-        return _batch(data, items, flip)
+        return (*_batch(data, items, flip, len(categories)), two_fold[items])
 
     def loss_fn(model, batch):
-        mask, numbers, phi = batch
+        mask, numbers, phi, fold = batch
         logits = model(mask, numbers)
-        target = soft_labels(phi, view.bins, settings.label_sd)
+        target = soft_labels(phi, view.bins, settings.label_sd, fold)
         loss = -(target * torch.log_softmax(logits, dim=1)).sum(dim=1).mean()
         return loss, {"ce": loss}
 
     spec = LoopSpec(settings.epochs, settings.batch_size, settings.seed, settings.checkpoint_every,
-                    {"train": asdict(settings), "view": asdict(view), "items": n}, settings.precision)
-    with StopFlag() as stop:
-        outcome = run_loop(run_dir / "train", net, opt, sched, n, make_batch, loss_fn, spec, Budget(max_minutes),
+                    {"train": asdict(settings), "view": asdict(view), "items": n, "categories": list(categories)},
+                    settings.precision)
+    if stop is None:
+        with StopFlag() as own:
+            outcome = run_loop(run_dir / "train", net, opt, sched, n, make_batch, loss_fn, spec,
+                               budget or Budget(None), stop=own)
+    else:
+        outcome = run_loop(run_dir / "train", net, opt, sched, n, make_batch, loss_fn, spec, budget or Budget(None),
                            stop=stop)
     if outcome.finished:
         torch.save({"format": CHECKPOINT_FORMAT, "config": net.config, "state_dict": net.state_dict(),
@@ -353,48 +412,60 @@ def load_net(run_dir: Path):
     return net.eval(), ckpt["settings"]
 
 
-def angle_error(a, b) -> np.ndarray:
-    """|a - b| of azimuths (radians) wrapped to [0, pi], in degrees."""
-    return np.degrees(np.abs(np.angle(np.exp(1j * (np.asarray(a) - np.asarray(b))))))
+def angle_error(a, b, period: int = 1) -> np.ndarray:
+    """|a - b| of azimuths (radians) in degrees, wrapped to [0, 180 / period] (``period`` 2: an
+    axis known up to its sign)."""
+    d = np.angle(np.exp(1j * period * (np.asarray(a) - np.asarray(b)))) / period
+    return np.degrees(np.abs(d))
 
 
-def predict_sets(net, arrays: Mapping[str, np.ndarray], window: int, batch: int = 512) -> tuple[np.ndarray, np.ndarray]:
-    """(azimuth, confidence) of every view of a set, as the runtime reads them."""
+def predict_sets(net, arrays: Mapping[str, np.ndarray], window: int, categories: Sequence[str], batch: int = 512
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(azimuth, confidence) of every view of a set, as the runtime reads them (the two-fold
+    categories' folded)."""
     import torch
 
     logits = []
     with torch.no_grad():
         for s in range(0, len(arrays["azimuth"]), batch):
             items = np.arange(s, min(s + batch, len(arrays["azimuth"])))
-            mask, numbers, _ = _batch(arrays, items, np.zeros(len(items), bool))
+            mask, numbers, _ = _batch(arrays, items, np.zeros(len(items), bool), len(categories))
             logits.append(net(mask, numbers).numpy())
-    read = [silhouette.read_azimuth(row, window) for row in np.concatenate(logits)]
+    periods = [2 if SYMMETRY[categories[c]] == "two_fold" else 1 for c in arrays["category"]]
+    read = [silhouette.read_azimuth(row, window, period)
+            for row, period in zip(np.concatenate(logits), periods, strict=True)]
     return np.array([r[0] for r in read]), np.array([r[1] for r in read])
 
 
 def evaluate(run_dir: Path, window: int, thresholds: Sequence[float] = (0.0, 0.3, 0.5, 0.7)) -> dict:
-    """Per validation set and confidence threshold: the share of views kept and, of those, the
-    median azimuth error and the shares within 10 and 20 degrees."""
+    """Per validation set, category and confidence threshold: the share of views kept and, of
+    those, the median azimuth error and the shares within 10 and 20 degrees."""
     net, _ = load_net(run_dir)
+    categories = _data_categories(run_dir / DATA_FILE)
     out = {}
     sets = _sets(run_dir / DATA_FILE)
     for name in SETS[1:]:
-        phi, conf = predict_sets(net, sets[name], window)
-        err = angle_error(phi, sets[name]["azimuth"])
-        rows = {}
-        for th in thresholds:
-            keep = conf >= th
-            e = err[keep]
-            rows[f"{th:g}"] = {"kept": float(keep.mean() * 100), "median": float(np.median(e)) if len(e) else None,
-                               "within10": float((e < 10).mean() * 100) if len(e) else None,
-                               "within20": float((e < 20).mean() * 100) if len(e) else None}
-        out[name] = rows
+        phi, conf = predict_sets(net, sets[name], window, categories)
+        for c, category in enumerate(categories):
+            mine = sets[name]["category"] == c
+            period = 2 if SYMMETRY[category] == "two_fold" else 1
+            err = angle_error(phi[mine], sets[name]["azimuth"][mine], period)
+            rows = {}
+            for th in thresholds:
+                keep = conf[mine] >= th
+                e = err[keep]
+                rows[f"{th:g}"] = {"kept": float(keep.mean() * 100),
+                                   "median": float(np.median(e)) if len(e) else None,
+                                   "within10": float((e < 10).mean() * 100) if len(e) else None,
+                                   "within20": float((e < 20).mean() * 100) if len(e) else None}
+            out[f"{name}/{category}"] = rows
     return out
 
 
 # ---------------------------------------------------------------- export
 
 
+@functools.lru_cache(maxsize=8)
 def handle_side_offset(ranges: shapes.TablewareRanges = shapes.DEFAULT_TABLEWARE, meshes: int = 2000,
                        seed: int = 0) -> float:
     """The mean distance (m), along x, from a tableware body's axis to the centre of its box.
@@ -411,51 +482,58 @@ def handle_side_offset(ranges: shapes.TablewareRanges = shapes.DEFAULT_TABLEWARE
 
 
 HANDLE_FILE = "handle.onnx"
+DEFAULT_WINDOW = 2  # bins each side of the best one that the runtime averages
 
 
-def add_to_models(model_dir: Path, run_dir: Path, categories: Sequence[str] = ("tableware",), window: int = 2,
-                  min_confidence: float = 0.0, centre_shift: float | None = None, command: str = "") -> Path:
+def add_to_models(model_dir: Path, run_dir: Path, window: int = DEFAULT_WINDOW, min_confidence: float = 0.0,
+                  command: str = "") -> Path:
     """Export ``RUN/handle.pt`` as ``handle.onnx`` into a model folder and name it in the manifest.
 
-    The graph's metadata repeats the folder's manifest facts (as stage 1's and stage 2's do); the
-    manifest's ``handle`` entry carries what the runtime needs to feed and read it. The manifest
-    is replaced last, atomically; the other graphs are not touched. ``centre_shift`` None:
-    ``handle_side_offset()`` of the rendered sets' family.
+    The graph serves the categories it was trained on (``DataSettings.categories``, in the order
+    of its view vector's one-hot); each must be a category of the folder with the symmetry the
+    net was trained for. The graph's metadata repeats the folder's manifest facts (as stage 1's
+    and stage 2's do); the manifest's ``handle`` entry carries what the runtime needs to feed and
+    read it, and each category's ``centre_shift``: ``handle_side_offset()`` for the tableware,
+    nothing for the container (its box is centred on its body). The manifest is replaced last,
+    atomically; the other graphs are not touched.
     """
     import onnx
     import torch
 
-    from export.nets.silhouette import SILHOUETTE_INPUTS, SILHOUETTE_OUTPUTS, VIEW_FEATURES
+    from export.nets.silhouette import SILHOUETTE_INPUTS, SILHOUETTE_OUTPUTS
     from export.to_onnx import _export_graph, _git_commit, _stamp, portable_provenance
     from transnet_infer.models import HANDLE_ENTRY, MANIFEST_NAME, load_manifest
 
     manifest = load_manifest(model_dir)
     known = {c.name: c for c in manifest.categories}
+    categories = _data_categories(run_dir / DATA_FILE)
     for name in categories:
-        if name not in known or known[name].symmetry != "none":
-            raise InputError("categories", f"{name!r} is not a category of {model_dir} without symmetry")
+        if name not in known or known[name].symmetry != SYMMETRY[name]:
+            raise InputError("categories", f"{name!r} is not a category of {model_dir} with symmetry "
+                                           f"{SYMMETRY[name]!r}")
     if not 0.0 <= min_confidence <= 1.0:
         raise InputError("min_confidence", f"must be in [0, 1], got {min_confidence}")
     net, settings = load_net(run_dir)
     v = settings["view"]
     with np.load(run_dir / DATA_FILE) as f:
         data = json.loads(str(f["settings"]))["data"]
-    if not 0 <= window < v["bins"] // 2:
-        raise InputError("window", f"must be in [0, {v['bins'] // 2}), got {window}")
+    if not 0 <= window < v["bins"] // 4:
+        raise InputError("window", f"must be in [0, {v['bins'] // 4}), got {window}")
     s = v["size"]
     tmp = model_dir / f".{HANDLE_FILE}.tmp"
-    example = (torch.rand(2, 1, s, s), torch.rand(2, VIEW_FEATURES))
+    example = (torch.rand(2, 1, s, s), torch.rand(2, net.view_features))
     batch = torch.export.Dim("batch", min=1)
     _export_graph(net, example, (SILHOUETTE_INPUTS, SILHOUETTE_OUTPUTS),
                   {"mask": {0: batch}, "view": {0: batch}}, tmp)
-    expected = {"inputs": {"mask": [-1, 1, s, s], "view": [-1, VIEW_FEATURES]},
+    expected = {"inputs": {"mask": [-1, 1, s, s], "view": [-1, net.view_features]},
                 "outputs": {"azimuth_logits": [-1, v["bins"]]}}
     entry = _stamp(tmp, HANDLE_ENTRY, json.dumps(manifest.facts(), sort_keys=True), expected)
     onnx.checker.check_model(str(tmp))
+    shift = round(handle_side_offset(), 6)
     entry.update({
         "file": HANDLE_FILE, "categories": list(categories), "fill": v["fill"], "supersample": v["supersample"],
         "length_scale": v["length_scale"], "window": window, "min_confidence": min_confidence,
-        "centre_shift": round(handle_side_offset() if centre_shift is None else float(centre_shift), 6),
+        "centre_shift": {c: shift if c == "tableware" else 0.0 for c in categories},
         "provenance": portable_provenance({"command": command, "data": data, "train": settings["train"], "view": v,
                                            "torch_version": torch.__version__.split("+")[0],
                                            "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(
@@ -487,17 +565,17 @@ def _parse_args(argv: Sequence[str]) -> argparse.Namespace:
     parser.add_argument("--train-views", type=int, default=DataSettings.train_views)
     parser.add_argument("--val-meshes", type=int, default=DataSettings.val_meshes)
     parser.add_argument("--val-views", type=int, default=DataSettings.val_views)
+    parser.add_argument("--categories", default=",".join(CATEGORIES),
+                        help=f"comma-separated, some of {', '.join(CATEGORIES)} (default all)")
     parser.add_argument("--epochs", type=int, default=TrainSettings.epochs)
     parser.add_argument("--batch-size", type=int, default=TrainSettings.batch_size)
     parser.add_argument("--width", type=int, default=TrainSettings.width)
     parser.add_argument("--precision", choices=("fp32", "bf16"), default=TrainSettings.precision)
     parser.add_argument("--max-minutes", type=float, help="stop the training (resumable) after this long")
-    parser.add_argument("--window", type=int, default=2, help="bins each side of the best one that are averaged")
+    parser.add_argument("--window", type=int, default=DEFAULT_WINDOW,
+                        help="bins each side of the best one that are averaged")
     parser.add_argument("--min-confidence", type=float, default=0.0,
                         help="below this the runtime keeps stage 2's x (the probability within the window)")
-    parser.add_argument("--centre-shift", type=float, default=None,
-                        help="metres the centre moves along the x read (default: the mean body-axis-to-box-centre "
-                             "distance of the rendered sets' tableware)")
     return parser.parse_args(argv)
 
 
@@ -507,7 +585,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
-    data = DataSettings(args.seed, args.train_meshes, args.train_views, args.val_meshes, args.val_views)
+    data = DataSettings(args.seed, args.train_meshes, args.train_views, args.val_meshes, args.val_views,
+                        tuple(c for c in args.categories.split(",") if c))
     view = ViewSettings()
     train_settings = replace(TrainSettings(), epochs=args.epochs, batch_size=args.batch_size, width=args.width,
                              seed=args.seed, precision=args.precision)
@@ -515,7 +594,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.step in ("data", "run"):
             write_data(args.run_dir, data, view, args.threads)
         if args.step in ("train", "run"):
-            outcome = train(args.run_dir, train_settings, view, args.max_minutes)
+            from export.train.loop import Budget
+
+            outcome = train(args.run_dir, train_settings, view, Budget(args.max_minutes))
             print(f"[export.silhouette] step {outcome.step} of {outcome.total_steps}"
                   f"{'' if outcome.finished else ' (stopped; run again to resume)'}", flush=True)
             if not outcome.finished:
@@ -525,7 +606,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.step in ("add", "run") and args.models is not None:
             command = shlex.join(["python", "-m", "export.silhouette", *argv])
             path = add_to_models(args.models, args.run_dir, window=args.window,
-                                 min_confidence=args.min_confidence, centre_shift=args.centre_shift, command=command)
+                                 min_confidence=args.min_confidence, command=command)
             print(f"wrote {path}")
         elif args.step == "add":
             raise InputError("--models", "add needs the model folder to write into")

@@ -370,9 +370,10 @@ class Estimator:
                 continue
             t = t_net[i]
             if read[i]:
-                # Stage 2 cannot tell the handle's side, so its centre sits near the body's axis;
-                # the box's centre is toward the handle.
-                t = t + self.manifest.handle.centre_shift * R[i][:, 0]
+                # Stage 2 cannot tell the tableware's handle side, so its centre sits near the
+                # body's axis; the box's centre is toward the handle (the category's shift).
+                h = self.manifest.handle
+                t = t + h.centre_shift[h.categories.index(r.category.name)] * R[i][:, 0]
             size = np.maximum(np.asarray(r.category.mean_size) + out2["s_res"][i], MIN_SIZE_M)
             if upright[i]:
                 t, size = _rested(t, size, planes[i], r.category.rest_weight)
@@ -388,6 +389,7 @@ class Estimator:
         exactly) and its confidence the reading's, for the instances that kept an outline and whose
         reading is at least the manifest's ``min_confidence``; ``read`` marks them."""
         h = self.manifest.handle
+        one_hot = np.eye(h.one_hot, dtype=np.float64)
         views, numbers, frames, which = [], [], [], []
         for i, r in enumerate(keep):
             frame = silhouette.view_frame(t[i], R[i][:, 2]) if finite[i] and r.outline is not None else None
@@ -396,7 +398,9 @@ class Estimator:
             if got is None:
                 continue
             views.append(got[0])
-            numbers.append([np.sin(frame.elevation), got[1] * np.linalg.norm(t[i]) / h.length_scale])
+            c = h.categories.index(r.category.name)
+            numbers.append([np.sin(frame.elevation), got[1] * np.linalg.norm(t[i]) / h.length_scale,
+                            *(one_hot[c] if h.one_hot else ())])
             frames.append(frame)
             which.append(i)
         read = np.zeros(len(keep), dtype=bool)
@@ -407,7 +411,8 @@ class Estimator:
                                   self.chunk_size)["azimuth_logits"]
         R, x_conf = R.copy(), x_conf.copy()
         for i, frame, row in zip(which, frames, logits, strict=True):
-            phi, confidence = silhouette.read_azimuth(row, h.window)
+            period = h.periods[h.categories.index(keep[i].category.name)]
+            phi, confidence = silhouette.read_azimuth(row, h.window, period)
             if confidence >= h.min_confidence:
                 R[i] = rotation.rotation_from_axes(R[i][:, 2], silhouette.axis_at(phi, frame), 1.0, 0.0)
                 x_conf[i] = confidence

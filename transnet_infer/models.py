@@ -103,11 +103,14 @@ class HandleSpec:
     """The handle graph and how to feed and read it (the manifest's ``handle`` entry).
 
     ``graph`` takes ``mask`` (n, 1, size, size), the upright views of ``pipeline.silhouette``
-    made with ``fill`` and ``supersample``, and ``view`` (n, 2): the sine of the view's elevation
-    and the view's half-side over ``length_scale`` metres; it gives ``azimuth_logits`` (n, bins).
-    The azimuth is read over ``window`` bins each side of the best, and taken for the x axis of
-    the instances of ``categories`` where the probability in that window is ``min_confidence``
-    or more; their centres then move ``centre_shift`` metres along that x (docs/SPEC.md §2.8).
+    made with ``fill`` and ``supersample``, and ``view`` (n, 2 + C): the sine of the view's
+    elevation, the view's half-side over ``length_scale`` metres, and the one-hot of the
+    instance's category in ``categories`` (C = their number, 0 when there is one); it gives
+    ``azimuth_logits`` (n, bins). The azimuth is read over ``window`` bins each side of the best
+    (``periods``: 2 for a category whose x is known up to its sign, from its symmetry), and taken
+    for the x axis of the instances of ``categories`` where the probability in that window is
+    ``min_confidence`` or more; their centres then move ``centre_shift`` metres (one per
+    category) along that x (docs/SPEC.md §2.8).
     """
 
     graph: GraphSpec
@@ -119,7 +122,13 @@ class HandleSpec:
     length_scale: float
     window: int
     min_confidence: float
-    centre_shift: float = 0.0
+    periods: tuple[int, ...]
+    centre_shift: tuple[float, ...]
+
+    @property
+    def one_hot(self) -> int:
+        """Length of the category one-hot at the end of the view vector."""
+        return len(self.categories) if len(self.categories) > 1 else 0
 
 
 @dataclass(frozen=True)
@@ -315,22 +324,35 @@ def _parse_graph(g: Mapping[str, Any], source: object, stage: str) -> GraphSpec:
     return GraphSpec(file=file, sha256=sha, inputs=shapes("inputs"), outputs=shapes("outputs"))
 
 
+# The x symmetries a silhouette reading serves, and the period of the azimuth read for each.
+_HANDLE_PERIODS = {"none": 1, "two_fold": 2}
+
+
 def _parse_handle(h: Mapping[str, Any], source: object, categories: tuple[Category, ...]) -> HandleSpec:
     graph = _parse_graph(h, source, HANDLE_ENTRY)
     get = _Getter(h, source, prefix=f"{HANDLE_ENTRY}.")
+    names = get.list_("categories")
+    known = {c.name: c for c in categories}
+    if (not names or len(set(map(str, names))) != len(names)
+            or any(not isinstance(n, str) or n not in known or known[n].symmetry not in _HANDLE_PERIODS
+                   for n in names)):
+        raise get._bad("categories", "a non-empty list of distinct categories of the manifest whose symmetry is "
+                                     f"one of {sorted(_HANDLE_PERIODS)}")
+    one_hot = len(names) if len(names) > 1 else 0
     mask, view, logits = graph.inputs.get("mask"), graph.inputs.get("view"), graph.outputs.get("azimuth_logits")
     ok = (
         sorted(graph.inputs) == ["mask", "view"] and list(graph.outputs) == ["azimuth_logits"]
         and len(mask) == 4 and mask[1] == 1 and mask[2] == mask[3] and mask[2] >= 8
-        and list(view[1:]) == [2] and len(logits) == 2 and logits[1] >= 4
+        and list(view[1:]) == [2 + one_hot] and len(logits) == 2 and logits[1] >= 4
     )
     if not ok:
-        raise ModelError(source, f"manifest field '{HANDLE_ENTRY}' must take mask [-1, 1, S, S] and view [-1, 2] "
-                                 "and give azimuth_logits [-1, bins]")
-    names = get.list_("categories")
-    known = {c.name: c for c in categories}
-    if not names or any(not isinstance(n, str) or n not in known or known[n].symmetry != "none" for n in names):
-        raise get._bad("categories", "a non-empty list of the manifest's categories without symmetry")
+        raise ModelError(source, f"manifest field '{HANDLE_ENTRY}' must take mask [-1, 1, S, S] and view "
+                                 f"[-1, {2 + one_hot}] (2 + the one-hot of its {len(names)} categories) and give "
+                                 "azimuth_logits [-1, bins]")
+    periods = tuple(_HANDLE_PERIODS[known[n].symmetry] for n in names)
+    bins = logits[1]
+    if max(periods) == 2 and bins % 2:
+        raise get._bad("categories", f"categories whose x has a sign only with an even number of bins, not {bins}")
     fill = get.float_("fill", minimum=0.0)
     if not 0.0 < fill <= 1.0:
         raise get._bad("fill", "a number in (0, 1]")
@@ -338,16 +360,19 @@ def _parse_handle(h: Mapping[str, Any], source: object, categories: tuple[Catego
     if length_scale <= 0:
         raise get._bad("length_scale", "a positive number")
     window = get.int_("window", minimum=0)
-    if 2 * window + 1 >= logits[1]:
-        raise get._bad("window", f"an integer with 2 x window + 1 below the {logits[1]} bins")
+    read_bins = bins // max(periods)
+    if 2 * window + 1 >= read_bins:
+        raise get._bad("window", f"an integer with 2 x window + 1 below the {read_bins} bins read")
     min_confidence = get.float_("min_confidence", minimum=0.0)
     if min_confidence > 1.0:
         raise get._bad("min_confidence", "a number in [0, 1]")
-    shift = h.get("centre_shift", 0.0)
-    if not is_number(shift) or not abs(shift) <= 0.1:
-        raise get._bad("centre_shift", "a number of metres in [-0.1, 0.1]")
-    return HandleSpec(graph, tuple(names), mask[2], logits[1], fill, get.int_("supersample", minimum=1),
-                      length_scale, window, min_confidence, float(shift))
+    shifts = h.get("centre_shift", {})
+    if (not isinstance(shifts, Mapping) or any(k not in names for k in shifts)
+            or any(not is_number(v) or not abs(v) <= 0.1 for v in shifts.values())):
+        raise get._bad("centre_shift", "a mapping from categories of the entry to metres in [-0.1, 0.1]")
+    return HandleSpec(graph, tuple(names), mask[2], bins, fill, get.int_("supersample", minimum=1),
+                      length_scale, window, min_confidence, periods,
+                      tuple(float(shifts.get(n, 0.0)) for n in names))
 
 
 def default_model_dir() -> Path:

@@ -1,8 +1,9 @@
 """The handle net: the azimuth of an instance's x about its z, read from its upright silhouette.
 
 Input: the mask as ``transnet_infer.pipeline.silhouette.upright_view`` gives it, (B, 1, S, S),
-and the view's two numbers (B, 2): the sine of the elevation and the square's half-side in units
-of ``length_scale`` metres. Output: scores of ``bins`` equal azimuth bins (B, bins), the first
+and the view vector (B, 2 + C): the sine of the elevation, the square's half-side in units of
+``length_scale`` metres, then the one-hot of the instance's category among the C the net serves
+(none when it serves one). Output: scores of ``bins`` equal azimuth bins (B, bins), the first
 centred on the view's forward direction.
 """
 
@@ -15,7 +16,7 @@ from transnet_infer.errors import InputError
 
 SILHOUETTE_INPUTS = ("mask", "view")
 SILHOUETTE_OUTPUTS = ("azimuth_logits",)
-VIEW_FEATURES = 2
+VIEW_NUMBERS = 2  # the view vector's entries before the category one-hot
 
 
 def _block(c_in: int, c_out: int) -> nn.Sequential:
@@ -37,20 +38,24 @@ class SilhouetteNet(nn.Module):
         Azimuth bins of the output.
     width : int
         Channels of the first block (doubled twice, then kept).
+    categories : int
+        Length of the category one-hot at the end of the view vector (0: one category, none).
     """
 
-    def __init__(self, size: int = 64, bins: int = 72, width: int = 24):
+    def __init__(self, size: int = 64, bins: int = 72, width: int = 24, categories: int = 0):
         super().__init__()
-        for name, value, low in (("size", size, 16), ("bins", bins, 4), ("width", width, 1)):
+        for name, value, low in (("size", size, 16), ("bins", bins, 4), ("width", width, 1),
+                                 ("categories", categories, 0)):
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise InputError(name, f"must be an integer >= {low}, got {value!r}")
         if size % 16:
             raise InputError("size", f"must be a multiple of 16, got {size}")
-        self.config = {"size": size, "bins": bins, "width": width}
+        self.config = {"size": size, "bins": bins, "width": width, "categories": categories}
+        self.view_features = VIEW_NUMBERS + categories
         w = width
         self.features = nn.Sequential(_block(1, w), _block(w, 2 * w), _block(2 * w, 4 * w), _block(4 * w, 4 * w))
         flat = 4 * w * (size // 16) ** 2
-        self.view = nn.Sequential(nn.Linear(VIEW_FEATURES, 32), nn.ReLU(inplace=True))
+        self.view = nn.Sequential(nn.Linear(self.view_features, 32), nn.ReLU(inplace=True))
         self.head = nn.Sequential(nn.Linear(flat + 32, 256), nn.ReLU(inplace=True), nn.Dropout(0.1),
                                   nn.Linear(256, bins))
 

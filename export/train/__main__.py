@@ -46,6 +46,10 @@ _HELP = {
                           'e.g. \'{"tableware": 3}\''),
     "val_objects": ("training shapes per category held out as the validation split; stage 2 keeps the "
                     "checkpoint that scores best on it (0: no split, the last step's weights)"),
+    "handle_categories": "comma-separated categories whose x the handle graph reads (empty: no handle graph)",
+    "handle_meshes": "procedural meshes per category the handle net's masks are drawn from",
+    "handle_views": "views of each of those meshes", "handle_epochs": "epochs of the handle net",
+    "handle_batch": "batch of the handle net",
     "precision": "forward passes of every training: fp32, or bf16 autocast with fp32 master weights",
 }
 
@@ -64,7 +68,7 @@ def _parser() -> argparse.ArgumentParser:
         flag = "--" + f.name.replace("_", "-")
         default = getattr(defaults, f.name)
         help_text = f"{_HELP.get(f.name, f.name.replace('_', ' '))} (default {default!r})"
-        if f.name in ("train_sets", "test_sets"):
+        if f.name in ("train_sets", "test_sets", "handle_categories"):
             p.add_argument(flag, type=lambda s: tuple(x for x in s.split(",") if x), default=None, help=help_text)
         elif f.name in ("stage2_net", "stage2_oversample"):
             p.add_argument(flag, type=json.loads, default=None, help=help_text)

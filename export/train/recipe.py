@@ -1,4 +1,4 @@
-"""The one-command recipe: data -> stage 1 (depth, normals) -> stage 2 -> export -> validate -> eval.
+"""The one-command recipe: data -> stage 1 (depth, normals) -> stage 2 -> export -> handle -> validate -> eval.
 
 Every step reads and writes only inside the run folder (plus the dataset root), is resumable,
 and stops cleanly when its ``Budget`` runs out; ``run_step("all", ...)`` chains them under one
@@ -12,7 +12,8 @@ budget. Layout of a run folder (docs/TRAINING.md)::
     stage2_inputs/           precomputed stage-1 outputs of the training patches
     stage2_inputs_gt/        their ground-truth depth and normals (--stage2-inputs ground_truth)
     stage2<suffix>/          state.pt, log.jsonl, stage2.pt, done.json
-    models<suffix>/          stage1.onnx, stage2.onnx, manifest.json
+    models<suffix>/          stage1.onnx, stage2.onnx, handle.onnx, manifest.json
+    handle/                  the handle net's masks (data.npz), train/, handle.pt, validation.json
     val<suffix>/             predictions.jsonl, metrics.json on the validation split (--val-objects)
     eval<suffix>/            predictions.jsonl, metrics.json
 
@@ -69,7 +70,7 @@ from transnet_infer.categories import CATEGORIES
 from transnet_infer.errors import DatasetError, InputError
 from transnet_infer.io import ClearPoseDataset, category_mean_sizes
 
-STEPS = ("data", "stage1", "stage2", "export", "validate", "eval", "report", "all")
+STEPS = ("data", "stage1", "stage2", "export", "handle", "validate", "eval", "report", "all")
 CONFIG_FILE = "config.json"
 DEFAULT_RUN_DIR = Path("~/.cache/transnet-infer/run")
 
@@ -129,6 +130,12 @@ class RecipeConfig:
     stage2_net: Mapping[str, Any] | None = None
     stage1_init: str | None = None
     stage2_init: str | None = None
+    # the handle graph (export.silhouette; no categories: none): meshes per category, views of each
+    handle_categories: tuple[str, ...] = ("tableware", "container")
+    handle_meshes: int = 3000
+    handle_views: int = 20
+    handle_epochs: int = 8
+    handle_batch: int = 128
 
     def to_dict(self) -> dict[str, Any]:
         return json.loads(json.dumps(asdict(self)))
@@ -140,7 +147,7 @@ class RecipeConfig:
         if unknown:
             raise InputError("config", f"unknown settings {unknown}")
         d = dict(d)
-        for key in ("train_sets", "test_sets"):
+        for key in ("train_sets", "test_sets", "handle_categories"):
             if d.get(key) is not None:
                 d[key] = tuple(d[key])
         return cls(**d)
@@ -408,6 +415,32 @@ def step_export(run: Run, budget: Budget, stop: StopFlag) -> bool:
     return True
 
 
+def step_handle(run: Run, budget: Budget, stop: StopFlag) -> bool:
+    """The handle graph of ``export.silhouette`` (it needs no rendered data): its masks in
+    ``RUN/handle/``, its training there (resumable), its validation table, and its entry in the
+    model folder that the export step wrote. One graph serves every variant of the run."""
+    from export import silhouette as sil
+
+    c = run.config
+    if not c.handle_categories:
+        log("handle: no categories, no graph")
+        return True
+    folder = run.dir / "handle"
+    view = sil.ViewSettings()
+    data = sil.DataSettings(c.seed, c.handle_meshes, c.handle_views, max(1, c.handle_meshes // 10),
+                            max(1, c.handle_views // 2), tuple(c.handle_categories))
+    sil.write_data(folder, data, view, c.workers)
+    settings = replace(sil.TrainSettings(), epochs=c.handle_epochs, batch_size=c.handle_batch, seed=c.seed,
+                       checkpoint_every=c.checkpoint_every)
+    if not sil.train(folder, settings, view, budget, stop).finished:
+        return False
+    table = sil.evaluate(folder, sil.DEFAULT_WINDOW)
+    (folder / "validation.json").write_text(json.dumps(table, indent=1) + "\n")
+    log("handle: within 10 degrees " + ", ".join(f"{k} {v['0']['within10']:.1f} %" for k, v in table.items()))
+    log(f"handle: wrote {sil.add_to_models(run.variant('models'), folder, command=run.command)}")
+    return True
+
+
 def _estimate_and_score(run: Run, refs, out: Path, held_out: frozenset[int] | None, budget: Budget,
                         stop: StopFlag, name: str, seed: int):
     """The Estimator (point draws of ``seed``) over ``refs`` -> ``out/predictions.jsonl``
@@ -510,11 +543,11 @@ def run_step(step: str, run: Run, budget: Budget, max_steps: int | None = None,
         # The report sets the variants beside the full features: a variant's run leaves it to that one.
         main = (run.config.features == "full" and run.config.stage2_inputs == "estimated"
                 and run.config.embedding == "pointformer")
-        chain = ("data", "stage1", "stage2", "export", "validate", "eval") + (("report",) if main else ())
+        chain = ("data", "stage1", "stage2", "export", "handle", "validate", "eval") + (("report",) if main else ())
     with StopFlag() as stop:
         for name in chain:
             fn = {"data": step_data, "stage1": step_stage1, "stage2": step_stage2, "export": step_export,
-                  "validate": step_validate, "eval": step_eval, "report": step_report}[name]
+                  "handle": step_handle, "validate": step_validate, "eval": step_eval, "report": step_report}[name]
             kwargs = {"max_steps": max_steps} if name in ("stage1", "stage2") else {}
             if name == "stage1":
                 kwargs["nets"] = nets

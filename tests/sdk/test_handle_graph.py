@@ -24,18 +24,29 @@ from transnet_infer import Estimator, ModelError  # noqa: E402
 from transnet_infer.models import METADATA_MANIFEST_KEY, METADATA_STAGE_KEY, ModelSet, load_manifest, sha256_file  # noqa: E402
 from transnet_infer.pipeline import silhouette  # noqa: E402
 
-SIZE, BINS, PEAK_BIN = 32, 36, 7
+SIZE, BINS, PEAK_BIN, CONTAINER_PEAK = 32, 36, 7, 11
 H, W = 120, 160
 K = np.array([[150.0, 0.0, 80.0], [0.0, 150.0, 60.0], [0.0, 0.0, 1.0]])
 
 
-def constant_graph(path: Path, facts: dict, stage: str = "handle", size: int = SIZE) -> None:
-    """logits = flatten(mask) @ 0 + view @ 0 + b, b a symmetric peak on PEAK_BIN."""
-    b = 4.0 * np.cos(silhouette.bin_centres(BINS) - silhouette.bin_centres(BINS)[PEAK_BIN])
+def peak(at: int, bins: int = BINS) -> np.ndarray:
+    """Bin scores of a peak on bin ``at``, symmetric about it."""
+    return 4.0 * np.cos(silhouette.bin_centres(bins) - silhouette.bin_centres(bins)[at])
+
+
+def constant_graph(path: Path, facts: dict, stage: str = "handle", size: int = SIZE,
+                   peaks: tuple[int, ...] = (PEAK_BIN,), bins: int = BINS) -> None:
+    """Scores that ignore the mask: one peak (a bias) for one category; for several, view @ W with
+    W's rows after the two view numbers holding each category's peak (so the one-hot picks it)."""
+    one_hot = len(peaks) if len(peaks) > 1 else 0
+    w_view = np.zeros((2 + one_hot, bins))
+    bias = peak(peaks[0], bins) if not one_hot else np.zeros(bins)
+    for c, at in enumerate(peaks if one_hot else ()):
+        w_view[2 + c] = peak(at, bins)
     inits = [
-        helper.make_tensor("w_mask", TensorProto.FLOAT, [size * size, BINS], np.zeros(size * size * BINS)),
-        helper.make_tensor("w_view", TensorProto.FLOAT, [2, BINS], np.zeros(2 * BINS)),
-        helper.make_tensor("b", TensorProto.FLOAT, [BINS], b.astype(np.float32)),
+        helper.make_tensor("w_mask", TensorProto.FLOAT, [size * size, bins], np.zeros(size * size * bins)),
+        helper.make_tensor("w_view", TensorProto.FLOAT, [2 + one_hot, bins], w_view.astype(np.float32).ravel()),
+        helper.make_tensor("b", TensorProto.FLOAT, [bins], bias.astype(np.float32)),
     ]
     nodes = [
         helper.make_node("Flatten", ["mask"], ["flat"], axis=1),
@@ -47,8 +58,8 @@ def constant_graph(path: Path, facts: dict, stage: str = "handle", size: int = S
     graph = helper.make_graph(
         nodes, "handle",
         [helper.make_tensor_value_info("mask", TensorProto.FLOAT, ["n", 1, size, size]),
-         helper.make_tensor_value_info("view", TensorProto.FLOAT, ["n", 2])],
-        [helper.make_tensor_value_info("azimuth_logits", TensorProto.FLOAT, ["n", BINS])], inits,
+         helper.make_tensor_value_info("view", TensorProto.FLOAT, ["n", 2 + one_hot])],
+        [helper.make_tensor_value_info("azimuth_logits", TensorProto.FLOAT, ["n", bins])], inits,
     )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
     model.ir_version = 9
@@ -56,14 +67,16 @@ def constant_graph(path: Path, facts: dict, stage: str = "handle", size: int = S
     onnx.save(model, str(path))
 
 
-def add_handle(folder: Path, **entry) -> Path:
+def add_handle(folder: Path, categories: tuple[str, ...] = ("tableware",), peaks: tuple[int, ...] = (PEAK_BIN,),
+               bins: int = BINS, **entry) -> Path:
     facts = load_manifest(folder).facts()
-    constant_graph(folder / "handle.onnx", facts)
+    constant_graph(folder / "handle.onnx", facts, peaks=peaks, bins=bins)
+    one_hot = len(categories) if len(categories) > 1 else 0
 
     def edit(d):
         d["handle"] = {"file": "handle.onnx", "sha256": sha256_file(folder / "handle.onnx"),
-                       "inputs": {"mask": [-1, 1, SIZE, SIZE], "view": [-1, 2]},
-                       "outputs": {"azimuth_logits": [-1, BINS]}, "categories": ["tableware"], "fill": 0.85,
+                       "inputs": {"mask": [-1, 1, SIZE, SIZE], "view": [-1, 2 + one_hot]},
+                       "outputs": {"azimuth_logits": [-1, bins]}, "categories": list(categories), "fill": 0.85,
                        "supersample": 2, "length_scale": 0.1, "window": 2, "min_confidence": 0.0, **entry}
 
     edit_manifest(folder, edit)
@@ -129,10 +142,35 @@ def test_tableware_x_takes_the_graphs_azimuth_and_nothing_else_moves(with_handle
     np.testing.assert_allclose(e.R[:, 0], expected, atol=1e-6)
     assert not np.allclose(p.R[:, 0], expected, atol=1e-2)
     # Its confidence: the probability of the five bins read (float64, from the logits alone).
-    b = 4.0 * np.cos(silhouette.bin_centres(BINS) - silhouette.bin_centres(BINS)[PEAK_BIN])
+    b = peak(PEAK_BIN)
     p_bins = np.exp(b - b.max()) / np.exp(b - b.max()).sum()
     assert e.x_confidence == pytest.approx(p_bins[PEAK_BIN - 2 : PEAK_BIN + 3].sum(), rel=1e-5)
     assert after[7].x_confidence == before[7].x_confidence
+
+
+def test_the_container_x_is_read_up_to_its_sign_from_its_own_one_hot(tmp_path, frame):
+    # Two categories: each one's scores come from its slot of the one-hot, so a swapped order
+    # would put each x at the other's peak.
+    rgb, depth, label = frame
+    plain = Estimator(without_handle(copy_models(tmp_path / "plain"))).estimate(rgb, depth, K, label, CATEGORIES)
+    folder = add_handle(copy_models(tmp_path / "two"), ("tableware", "container"), (PEAK_BIN, CONTAINER_PEAK))
+    assert load_manifest(folder).handle.periods == (1, 2)
+    got = Estimator(folder).estimate(rgb, depth, K, label, CATEGORIES)
+    before, after = {e.object_id: e for e in plain.instances}, {e.object_id: e for e in got.instances}
+    for oid in (3, 7):
+        np.testing.assert_allclose(after[oid].R[:, 2], before[oid].R[:, 2], atol=1e-12)
+        np.testing.assert_allclose(after[oid].t, before[oid].t, atol=1e-12)
+    tw, box = after[3], after[7]
+    np.testing.assert_allclose(tw.R[:, 0], silhouette.axis_at(2 * math.pi * PEAK_BIN / BINS,
+                                                              silhouette.view_frame(tw.t, tw.R[:, 2])), atol=1e-6)
+    # The container's scores are folded onto the half circle: the azimuth read is the peak's
+    # up to pi, and the sign of x is arbitrary.
+    expected = silhouette.axis_at(2 * math.pi * CONTAINER_PEAK / BINS, silhouette.view_frame(box.t, box.R[:, 2]))
+    assert abs(box.R[:, 0] @ expected) == pytest.approx(1.0, abs=1e-9)
+    b = peak(CONTAINER_PEAK)
+    p_bins = np.exp(b - b.max()) / np.exp(b - b.max()).sum()
+    folded = p_bins[: BINS // 2] + p_bins[BINS // 2:]
+    assert box.x_confidence == pytest.approx(folded[CONTAINER_PEAK - 2: CONTAINER_PEAK + 3].sum(), rel=1e-5)
 
 
 def test_below_min_confidence_the_network_x_is_kept(tmp_path, frame):
@@ -149,7 +187,7 @@ def test_the_centre_moves_along_the_x_read(tmp_path, frame):
     # Without the support plane nothing else moves t: the shift is all of the difference.
     rgb, depth, label = frame
     plain = add_handle(copy_models(tmp_path / "plain"))
-    shifted = add_handle(copy_models(tmp_path / "shifted"), centre_shift=0.02)
+    shifted = add_handle(copy_models(tmp_path / "shifted"), centre_shift={"tableware": 0.02})
     a = Estimator(plain, upright_within=None).estimate(rgb, depth, K, label, CATEGORIES)
     b = Estimator(shifted, upright_within=None).estimate(rgb, depth, K, label, CATEGORIES)
     ea, eb = {e.object_id: e for e in a.instances}, {e.object_id: e for e in b.instances}
@@ -166,8 +204,12 @@ def test_the_centre_moves_along_the_x_read(tmp_path, frame):
     (lambda h: h.update(length_scale=0.0), "handle.length_scale"),
     (lambda h: h.update(min_confidence=1.5), "handle.min_confidence"),
     (lambda h: h.update(supersample=0), "handle.supersample"),
-    (lambda h: h.update(centre_shift=0.5), "handle.centre_shift"),
-    (lambda h: h.update(centre_shift="1cm"), "handle.centre_shift"),
+    (lambda h: h.update(categories=["tableware", "tableware"]), "handle.categories"),
+    (lambda h: h.update(centre_shift={"tableware": 0.5}), "handle.centre_shift"),
+    (lambda h: h.update(centre_shift={"tableware": "1cm"}), "handle.centre_shift"),
+    (lambda h: h.update(centre_shift={"container": 0.01}), "handle.centre_shift"),
+    (lambda h: h.update(centre_shift=0.01), "handle.centre_shift"),
+    (lambda h: h.update(categories=["tableware", "container"]), r"view \[-1, 4\]"),
     (lambda h: h["inputs"].update(view=[-1, 3]), "'handle' must take mask"),
     (lambda h: h.pop("fill"), "'handle.fill' is missing"),
 ])
@@ -175,6 +217,12 @@ def test_a_bad_handle_entry_is_named(with_handle, edit, message):
     edit_manifest(with_handle, lambda d: edit(d["handle"]))
     with pytest.raises(ModelError, match=message):
         load_manifest(with_handle)
+
+
+def test_a_two_fold_category_needs_an_even_number_of_bins(tmp_path):
+    folder = add_handle(copy_models(tmp_path / "odd"), ("container",), (CONTAINER_PEAK,), bins=35)
+    with pytest.raises(ModelError, match="handle.categories.*even number of bins"):
+        load_manifest(folder)
 
 
 def test_a_handle_graph_stamped_for_another_stage_is_refused(with_handle):

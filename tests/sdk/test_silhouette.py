@@ -117,3 +117,29 @@ def test_read_azimuth_against_a_float64_reference(peak, window, sharpness):
     assert abs(np.angle(np.exp(1j * (phi - ref)))) < 1e-5
     # A symmetric peak is read where it is, to well within a bin.
     assert abs(np.angle(np.exp(1j * (phi - peak)))) < (math.pi / bins if window else 1.01 * math.pi / bins)
+
+
+@given(st.floats(-math.pi, math.pi), st.integers(0, 4), st.floats(0.5, 20.0), st.floats(0.0, 1.0))
+def test_read_azimuth_of_an_axis_without_sign_against_a_float64_reference(peak, window, sharpness, share):
+    # Two peaks, opposite each other, of any shares: an axis up to its sign is where both point.
+    bins = 72
+    centres = silhouette.bin_centres(bins)
+    p = (share * np.exp(sharpness * np.cos(centres - peak))
+         + (1 - share) * np.exp(sharpness * np.cos(centres - peak - math.pi)))
+    phi, confidence = silhouette.read_azimuth(np.log(p).astype(np.float32), window, period=2)
+    p = p / p.sum()
+    half = [p[j] + p[j + bins // 2] for j in range(bins // 2)]
+    k = int(np.argmax(half))
+    near = [(k + j) % (bins // 2) for j in range(-window, window + 1)]
+    assert confidence == pytest.approx(sum(half[j] for j in near), rel=1e-5)
+    # Each folded bin j stands for the azimuths 2 pi j / bins and that plus pi.
+    ref = 0.5 * math.atan2(sum(half[j] * math.sin(4 * math.pi * j / bins) for j in near),
+                           sum(half[j] * math.cos(4 * math.pi * j / bins) for j in near))
+    assert -math.pi / 2 <= phi <= math.pi / 2
+    assert abs(np.angle(np.exp(2j * (phi - ref)))) < 2e-5
+    assert abs(np.angle(np.exp(2j * (phi - peak)))) / 2 < math.pi / bins * 1.01
+
+
+def test_read_azimuth_refuses_another_period():
+    with pytest.raises(ValueError, match="period"):
+        silhouette.read_azimuth(np.zeros(8), 1, period=3)

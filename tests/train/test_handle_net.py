@@ -101,13 +101,47 @@ def test_the_labels_point_where_the_silhouette_shows_the_handle():
     assert (np.sign(np.cos(phi[ahead])) == np.sign(off[ahead, 1])).mean() > 0.95
 
 
+def _principal_angle(mask: np.ndarray) -> float:
+    """Direction (radians, mod pi) of the largest second moment of a view, image x right, y down."""
+    m = mask.astype(np.float64)
+    yy, xx = np.mgrid[0 : m.shape[0], 0 : m.shape[1]] + 0.5
+    w = m / m.sum()
+    cx, cy = (w * xx).sum(), (w * yy).sum()
+    sxx, syy, sxy = (w * (xx - cx) ** 2).sum(), (w * (yy - cy) ** 2).sum(), (w * (xx - cx) * (yy - cy)).sum()
+    return 0.5 * math.atan2(2 * sxy, sxx - syy)
+
+
+def test_the_container_labels_lie_along_the_long_side_the_silhouette_shows():
+    # A flat slab, long along x, seen from high above: the outline's long axis is x's direction
+    # in the view, (sin phi, -cos phi) in image coordinates (the tableware test above fixes the
+    # convention), up to its sign.
+    mesh = _box((-0.08, -0.02, -0.004), (0.08, 0.02, 0.004))
+    s = S.ViewSettings(occlude_p=0.0, morph_p=0.0, elevation=(75.0, 85.0), off_centre=0.1)
+    rng = np.random.default_rng(1)
+    got = [v for v in (S.sample_view(rng, mesh, s) for _ in range(80)) if v is not None]
+    assert len(got) >= 40
+    err = [S.angle_error(_principal_angle(g[0]), math.atan2(-math.cos(g[2]), math.sin(g[2])), period=2)
+           for g in got]
+    assert np.median(err) < 4.0 and np.percentile(err, 90) < 10.0
+
+
+def test_the_wide_containers_keep_x_their_long_side():
+    for i in range(30):
+        v = S._mesh(0, "train", "container", i).vertices
+        assert np.ptp(v[:, 0]) >= np.ptp(v[:, 1])
+        np.testing.assert_allclose((v.max(axis=0) + v.min(axis=0)) / 2, 0.0, atol=1e-9)
+
+
 def test_the_views_are_a_pure_function_of_the_seed():
     s = S.ViewSettings()
     a, b = S.make_set(1, "train", 2, 3, s), S.make_set(1, "train", 2, 3, s, workers=2)
     for k in a:
         np.testing.assert_array_equal(a[k], b[k])
+    assert a["category"].tolist() == [0] * 6 + [1] * 6 and a["mesh"].tolist() == [0, 0, 0, 1, 1, 1] * 2
     c = S.make_set(2, "train", 2, 3, s)
     assert not np.array_equal(a["mask"], c["mask"])
+    with pytest.raises(InputError, match="categories"):
+        S.make_set(1, "train", 2, 3, s, categories=("bowl",))
 
 
 def test_soft_labels_against_a_float64_reference():
@@ -121,6 +155,19 @@ def test_soft_labels_against_a_float64_reference():
         assert row.sum() == pytest.approx(1.0, abs=1e-6)
     # -0.05 rad wraps to the bins just below 2 pi: the first and last bins share its mass.
     assert got[3, 0] > got[3, 1] and got[3, 35] > got[3, 34]
+
+
+def test_two_fold_soft_labels_put_half_the_mass_opposite():
+    phi = np.array([0.3, 2.0, -1.0])
+    fold = np.array([True, False, True])
+    got = S.soft_labels(phi, 72, 5.0, fold).numpy()
+    centres = 2 * np.pi * np.arange(72) / 72
+    for row, p, f in zip(got, phi, fold, strict=True):
+        ref = np.zeros(72)
+        for at, share in ([(p, 0.5), (p + np.pi, 0.5)] if f else [(p, 1.0)]):
+            g = np.exp(-0.5 * (np.angle(np.exp(1j * (at - centres))) / np.radians(5.0)) ** 2)
+            ref += share * g / g.sum()
+        np.testing.assert_allclose(row, ref, atol=1e-5)
 
 
 def test_handle_side_offset_against_the_parts_extents():
@@ -146,21 +193,25 @@ def test_the_net_checks_its_arguments():
 def test_run_trains_exports_and_the_runtime_uses_it(tmp_path, capsys):
     run, models = tmp_path / "run", copy_models(tmp_path / "models")
     args = ["run", "--run-dir", str(run), "--models", str(models), "--train-meshes", "4", "--train-views", "8",
-            "--val-meshes", "2", "--val-views", "4", "--epochs", "2", "--batch-size", "8", "--centre-shift", "0.01"]
+            "--val-meshes", "2", "--val-views", "4", "--epochs", "2", "--batch-size", "8"]
     assert S.main(args) == 0
     printed = capsys.readouterr().out
     table = json.loads(printed[printed.index("{") : printed.rindex("}") + 1])
-    assert set(table) == {"val_wide", "val_rendered"} and table["val_wide"]["0"]["kept"] == 100.0
+    assert set(table) == {f"{s}/{c}" for s in ("val_wide", "val_rendered") for c in S.CATEGORIES}
+    assert table["val_wide/container"]["0"]["kept"] == 100.0
     m = load_manifest(models)
-    assert m.handle.categories == ("tableware",) and m.handle.size == S.ViewSettings().size
+    assert m.handle.categories == ("tableware", "container") and m.handle.size == S.ViewSettings().size
+    assert m.handle.periods == (1, 2)
     assert m.raw["handle"]["provenance"]["data"]["train_meshes"] == 4
-    assert m.handle.centre_shift == 0.01
+    assert m.handle.centre_shift == (round(S.handle_side_offset(), 6), 0.0)
     # Provenance ships with the models: no path of this machine in it.
     assert str(tmp_path) not in json.dumps(m.raw["handle"])
     # The exported graph computes what the trained net computes.
     net, _ = S.load_net(run)
     data = S._sets(run / S.DATA_FILE)["val_wide"]
-    mask, numbers, _ = S._batch(data, np.arange(4), np.zeros(4, bool))
+    items = np.array([0, 1, len(data["azimuth"]) - 2, len(data["azimuth"]) - 1])  # both categories
+    mask, numbers, _ = S._batch(data, items, np.zeros(4, bool), 2)
+    assert numbers.shape == (4, 4) and numbers[:, 2:].tolist() == [[1, 0], [1, 0], [0, 1], [0, 1]]
     with torch.no_grad():
         ref = net(mask, numbers).numpy()
     got = ModelSet(models).run("handle", {"mask": mask.numpy(), "view": numbers.numpy()}, 16)["azimuth_logits"]
@@ -175,6 +226,7 @@ def test_run_trains_exports_and_the_runtime_uses_it(tmp_path, capsys):
     depth = np.full((120, 160), 0.8, np.float32)
     label = np.zeros((120, 160), np.int32)
     label[40:80, 60:100] = 1
+    label[90:110, 20:60] = 2
     calls = []
     est = Estimator(models)
     run_graph = est._models.run
@@ -184,5 +236,6 @@ def test_run_trains_exports_and_the_runtime_uses_it(tmp_path, capsys):
         return run_graph(stage, feeds, chunk)
 
     est._models.run = record
-    r = est.estimate(rgb, depth, np.array([[150.0, 0, 80], [0, 150.0, 60], [0, 0, 1]]), label, {1: "tableware"})
-    assert len(r.instances) == 1 and calls == ["stage1", "stage2", "handle"]
+    K_frame = np.array([[150.0, 0, 80], [0, 150.0, 60], [0, 0, 1]])
+    r = est.estimate(rgb, depth, K_frame, label, {1: "tableware", 2: "container"})
+    assert len(r.instances) == 2 and calls == ["stage1", "stage2", "handle"]

@@ -512,7 +512,8 @@ def test_recipe_all_steps_and_variants_on_the_tiny_set(tiny, tmp_path):
               "--depth-width", "4", "--normals-width", "4", "--stage2-net", json.dumps(TINY_STAGE2),
               "--num-points", "32", "--depth-epochs", "1", "--normals-epochs", "1", "--stage2-epochs", "1",
               "--depth-batch", "4", "--normals-batch", "4", "--stage2-batch", "4", "--stage2-views", "1",
-              "--val-objects", "1"]
+              "--val-objects", "1", "--handle-meshes", "2", "--handle-views", "4", "--handle-epochs", "1",
+              "--handle-batch", "8"]
     assert train_main(["stage1", *common]) == 1  # no cache yet: the error names the missing index
     assert train_main(["data", *common]) == 0
     assert train_main(["stage1", "--run-dir", str(run), "--max-steps", "2"]) == EXIT_STOPPED
@@ -523,6 +524,10 @@ def test_recipe_all_steps_and_variants_on_the_tiny_set(tiny, tmp_path):
     manifest = json.loads((run / "models_no_normals" / "manifest.json").read_text())
     assert manifest["provenance"]["active_point_features"] == list(s2.FEATURE_SETS["no_normals"])
     assert manifest["patch_size"] == P and manifest["provenance"]["trained"] is True
+    # The handle graph is part of the chain: trained once in RUN/handle, added to each model folder.
+    assert manifest["handle"]["categories"] == ["tableware", "container"]
+    assert manifest["handle"]["provenance"]["data"]["train_meshes"] == 2
+    assert set(json.loads((run / "handle" / "validation.json").read_text())) >= {"val_wide/container"}
     # Provenance paths are relative to the run folder, wherever the command ran from.
     assert manifest["provenance"]["command"].endswith("--run-dir . --features no_normals")
     assert "/tmp/" not in (run / "models_no_normals" / "manifest.json").read_text()
@@ -553,6 +558,9 @@ def test_recipe_all_steps_and_variants_on_the_tiny_set(tiny, tmp_path):
     assert train_main(["all", "--run-dir", str(run), "--features", "full", "--stage2-inputs", "ground_truth"]) == 0
     gt_manifest = json.loads((run / "models_gt" / "manifest.json").read_text())
     assert gt_manifest["provenance"]["stage2_inputs"] == "ground_truth"
+    # The handle net was trained once, for both folders: one epoch of 16 views in batches of 8.
+    assert gt_manifest["handle"]["provenance"]["train"] == manifest["handle"]["provenance"]["train"]
+    assert [r["step"] for r in read_log(run / "handle" / "train" / "log.jsonl")] == [1, 2]
     assert (run / "eval_gt" / "metrics.json").exists() and not (run / "report").exists()
     # The 3D-GCN embedding (the GPV-Pose-style baseline on depth alone, and Table 2's row): its own
     # folders; a stopped stage 2 resumes from the stored settings.

@@ -144,7 +144,7 @@ def bin_centres(bins: int) -> np.ndarray:
     return 2 * np.pi * np.arange(bins) / bins
 
 
-def read_azimuth(logits, window: int) -> tuple[float, float]:
+def read_azimuth(logits, window: int, period: int = 1) -> tuple[float, float]:
     """The azimuth and its confidence from a row of bin scores.
 
     Parameters
@@ -153,19 +153,28 @@ def read_azimuth(logits, window: int) -> tuple[float, float]:
         Unnormalised log-probabilities of the bins of ``bin_centres``.
     window : int
         Bins on each side of the most probable one that are averaged with it.
+    period : {1, 2}
+        2 for an axis known up to its sign: the probability of each bin and of the opposite one
+        are added first (``bins`` even), and the azimuth is read on the half circle.
 
     Returns
     -------
     (float, float)
-        The circular mean (radians) of the most probable bin and its ``window`` neighbours on each
-        side, weighted by probability; and the probability they hold together, in [0, 1].
+        The circular mean (radians; in (-pi/2, pi/2] for period 2) of the most probable bin and
+        its ``window`` neighbours on each side, weighted by probability; and the probability they
+        hold together, in [0, 1].
     """
     z = np.asarray(logits, dtype=np.float64)
     p = np.exp(z - z.max())
     p /= p.sum()
+    if period == 2:
+        p = p[: len(p) // 2] + p[len(p) // 2:]
+    elif period != 1:
+        raise ValueError(f"period must be 1 or 2, got {period}")
     bins = len(p)
     k = int(np.argmax(p))
     near = np.arange(k - window, k + window + 1) % bins
     w = p[near]
-    phi = bin_centres(bins)[near]
-    return float(np.arctan2(w @ np.sin(phi), w @ np.cos(phi))), float(w.sum())
+    # On the half circle the angles are doubled, averaged on the full circle and halved back.
+    phi = period * bin_centres(period * bins)[near]
+    return float(np.arctan2(w @ np.sin(phi), w @ np.cos(phi))) / period, float(w.sum())
