@@ -19,3 +19,10 @@ def edit_manifest(folder: Path, edit) -> None:
     d = json.loads(path.read_text())
     edit(d)
     path.write_text(json.dumps(d))
+
+
+def without_handle(folder: Path) -> Path:
+    """The folder with no handle graph (the bundled models have one)."""
+    edit_manifest(folder, lambda d: d.pop("handle", None))
+    (folder / "handle.onnx").unlink(missing_ok=True)
+    return folder

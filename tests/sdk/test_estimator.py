@@ -23,6 +23,7 @@ import pytest
 from backends import RUNTIMES
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
+from modelfolders import copy_models, without_handle
 
 from benchmarks.memory_bounds import measure
 from transnet_infer import Estimator, FrameEstimate, InputError, TransNetError
@@ -229,10 +230,11 @@ def test_an_instance_skipped_before_stage_two_leaves_the_others_unchanged(est, f
     alone = est.estimate(rgb, depth, K, label, {7: "container"}, **maps)
     assert [s.object_id for s in both.skipped] == [3] and "positive completed depth" in both.skipped[0].reason
     assert [e.object_id for e in both.instances] == [e.object_id for e in alone.instances] == [7]
-    assert [stage for stage, _ in calls] == ["stage2", "stage2"]
-    feeds_both, feeds_alone = calls[0][1], calls[1][1]
-    for name in ("points", "xyz", "category"):
-        np.testing.assert_array_equal(feeds_both[name], feeds_alone[name])
+    # The container's x is the handle graph's: its views too are the same either way.
+    assert [stage for stage, _ in calls] == ["stage2", "handle", "stage2", "handle"]
+    for (_, feeds_both), (_, feeds_alone) in ((calls[0], calls[2]), (calls[1], calls[3])):
+        for name in feeds_both:
+            np.testing.assert_array_equal(feeds_both[name], feeds_alone[name])
     a, b = both.instances[0], alone.instances[0]
     np.testing.assert_array_equal(a.R, b.R)
     np.testing.assert_array_equal(a.t, b.t)
@@ -663,10 +665,11 @@ def test_sixty_instances_in_an_8k_frame_in_bounded_memory():
     assert m["rss_peak_mb"] - m["rss_inputs_mb"] < 900, m
 
 
-def test_a_footprint_category_takes_x_from_its_points_and_keeps_the_networks_z(frame, monkeypatch):
-    """The shipped manifest takes the container's x from its points (docs/SPEC.md §6): R's z is what
-    the network's axes give, R's x the footprint of exactly the points stage 2 saw; with the
-    network as the source, R is the network's."""
+def test_a_footprint_category_takes_x_from_its_points_and_keeps_the_networks_z(frame, monkeypatch, tmp_path):
+    """The shipped manifest takes the container's x from its points (docs/SPEC.md §6) where no
+    handle graph reads it (the bundled one does: here it is taken out): R's z is what the
+    network's axes give, R's x the footprint of exactly the points stage 2 saw; with the network
+    as the source, R is the network's."""
     import dataclasses
 
     from transnet_infer.models import Manifest
@@ -675,7 +678,7 @@ def test_a_footprint_category_takes_x_from_its_points_and_keeps_the_networks_z(f
     rgb, depth, _ = frame
     label = np.zeros((H, W), np.int32)
     label[40:52, 30:110] = 5  # an elongated silhouette
-    est = Estimator()
+    est = Estimator(without_handle(copy_models(tmp_path / "models")))
     assert est.manifest.category("container").x_axis == "footprint"
     calls = []
     run = est._models.run
@@ -702,6 +705,9 @@ def test_a_footprint_category_takes_x_from_its_points_and_keeps_the_networks_z(f
     # Another category of the same frame keeps the network's z and takes no footprint: its x is
     # the handle graph's (tests/sdk/test_handle_graph.py), which runs after stage 2.
     monkeypatch.setattr(Manifest, "category", real)
+    est = Estimator()
+    run = est._models.run  # what record() calls from now on
+    monkeypatch.setattr(est._models, "run", record)
     mug = est.estimate(rgb, depth, K, label, {5: "tableware"}).instances[0]
     (stage, _, out), (last, _, _) = calls[-2], calls[-1]
     assert (stage, last) == ("stage2", "handle")

@@ -17,7 +17,7 @@ pytest.importorskip("onnx", reason="needs the 'export' extra: pip install '.[exp
 
 import onnx  # noqa: E402
 from backends import BACKENDS  # noqa: E402
-from modelfolders import copy_models, edit_manifest  # noqa: E402
+from modelfolders import copy_models, edit_manifest, without_handle  # noqa: E402
 from onnx import TensorProto, helper  # noqa: E402
 
 from transnet_infer import Estimator, ModelError  # noqa: E402
@@ -80,13 +80,6 @@ def add_handle(folder: Path, categories: tuple[str, ...] = ("tableware",), peaks
                        "supersample": 2, "length_scale": 0.1, "window": 2, "min_confidence": 0.0, **entry}
 
     edit_manifest(folder, edit)
-    return folder
-
-
-def without_handle(folder: Path) -> Path:
-    """The folder with no handle entry (the bundled models have one)."""
-    edit_manifest(folder, lambda d: d.pop("handle", None))
-    (folder / "handle.onnx").unlink(missing_ok=True)
     return folder
 
 
