@@ -88,7 +88,8 @@ PARTS = ("crop", "stage1", "points", "stage2", "rotation", "total")
 GRAPHS, OUTSIDE, OUTSIDE_SHARE = "graphs", "outside_graphs", "outside_graphs_share"
 # The seconds inside each stage's graph alone (the stage parts of FrameEstimate.timings include
 # the NumPy work around the call): what the multiply-add rates are computed over.
-# The handle graph runs only where the model folder has one (for the 6-instance frame's tableware).
+# The handle graph runs only where the model folder has one (for the container of the 3- and 6-instance
+# frames and the tableware of the 6-instance one).
 GRAPH_STAGES = {"stage1": "graph_stage1", "stage2": "graph_stage2", "handle": "graph_handle"}
 PIPELINES = ("onnxruntime-fp32", "onnxruntime-int8", "openvino-fp32", "openvino-bf16", "openvino-int8",
              "torch-fp32", "torch-bf16")
