@@ -14,6 +14,7 @@ pytest.importorskip("onnx", reason="needs the 'export' extra: pip install '.[exp
 import onnx  # noqa: E402
 import onnxruntime as ort  # noqa: E402
 import torch  # noqa: E402
+from stubnets import PassThroughStage1  # noqa: E402
 
 from export.nets import (  # noqa: E402
     STAGE1_INPUTS,
@@ -51,6 +52,13 @@ def _narrow_nets(seed: int = 0) -> tuple[Stage1Net, PointformerNet]:
             m.running_var.copy_(0.5 + torch.rand(m.num_features, generator=gen))
             m.weight.data.copy_(1.0 + 0.2 * torch.randn(m.num_features, generator=gen))
     return stage1.eval(), stage2.eval()
+
+
+def _small_stage2(seed: int) -> PointformerNet:
+    """The smallest Pointformer, for tests where the stage-2 graph only has to carry the weights it
+    was given: with one block, not two, it exports in about half the time of the narrow one."""
+    torch.manual_seed(seed)
+    return PointformerNet(dim=16, blocks=1, heads=2, ffn_mult=1, global_dim=16, decoder_dim=16).eval()
 
 
 @pytest.fixture(scope="module")
@@ -144,9 +152,9 @@ def test_failed_export_leaves_the_folder_as_it_was(exported, tmp_path):
     out = tmp_path / "models"
     out.mkdir()
     (out / "manifest.json").write_text("old")
-    stage1, _ = _narrow_nets()
+    # Stage 1 exports (its graph is in the temporary folder) before stage 2 fails.
     with pytest.raises(Exception, match="broken on purpose"):
-        export_models(out, stage1, _Broken(), patch_size=P, num_points=N, mean_sizes=MEAN_SIZES,
+        export_models(out, PassThroughStage1(), _Broken(), patch_size=P, num_points=N, mean_sizes=MEAN_SIZES,
                       provenance=PROVENANCE)
     assert [p.name for p in out.iterdir()] == ["manifest.json"]
     assert (out / "manifest.json").read_text() == "old"
@@ -176,7 +184,9 @@ def test_bad_arguments_are_refused_before_writing(tmp_path, change, match):
 
 
 def test_cli_exports_checkpoints_and_records_provenance(tmp_path):
-    stage1, stage2 = _narrow_nets(seed=3)
+    # The checkpoints must rebuild as a Stage1Net and a PointformerNet: the smallest of each export fastest.
+    stage2 = _small_stage2(seed=3)
+    stage1 = Stage1Net(DepthNet(4, levels=1, embed=4), NormalNet(4, levels=1))  # drawn after that seed
     train = {"data_seed": 7, "data": "synthetic v1", "command": "python -m export.train"}
     save_checkpoint(tmp_path / "s1.pt", stage1, "stage1", train)
     save_checkpoint(tmp_path / "s2.pt", stage2, "stage2", train)
@@ -201,10 +211,11 @@ def test_reexport_keeps_the_training_commit_and_writes_rest_weights(exported, tm
     import export.nets.from_onnx
     import export.to_onnx
 
-    src, _, stage1, stage2 = exported
+    src = exported[0]
     # The weights a folder's graphs rebuild to are tests/train/test_nets_from_onnx.py's subject;
-    # here the re-export is handed the very modules the folder was exported from.
-    monkeypatch.setattr(export.nets.from_onnx, "nets_from_onnx", lambda folder: (stage1, stage2))
+    # here the re-export is handed nets that are quick to export, and writes their weights.
+    stage2 = _small_stage2(seed=4)
+    monkeypatch.setattr(export.nets.from_onnx, "nets_from_onnx", lambda folder: (PassThroughStage1(), stage2))
     monkeypatch.setattr(export.to_onnx, "_git_commit", lambda: "b" * 40)
     first = tmp_path / "m1"
     assert main(["--from-models", str(src), "--out", str(first), "--rest-weights", '{"bowl": 0.25}']) == 0

@@ -66,9 +66,11 @@ def test_provenance_paths_become_relative_to_the_run_folder():
 def test_an_export_ships_no_machine_path(tmp_path):
     torch.manual_seed(0)
     run = tmp_path / "run"
+    # Narrow nets with every kind of module of the default ones (a block, a level of each U-Net):
+    # it is the kinds of node that carry the exporter's annotations, not how many repeat.
     out = export_models(
-        run / "models", Stage1Net(DepthNet(width=16), NormalNet(width=16)), PointformerNet(dim=32, global_dim=32,
-                                                                                           decoder_dim=32),
+        run / "models", Stage1Net(DepthNet(4, levels=1, embed=4), NormalNet(4, levels=1)),
+        PointformerNet(dim=16, blocks=1, heads=2, global_dim=16, decoder_dim=16),
         patch_size=32, num_points=16, mean_sizes={c.name: [0.1, 0.1, 0.1] for c in CATEGORIES},
         provenance={"trained": False, "data_seed": None, "data": f"dataset {tmp_path / 'synth'}",
                     "command": f"python -m export.to_onnx --out {run / 'models'}"},

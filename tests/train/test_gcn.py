@@ -16,6 +16,7 @@ pytest.importorskip("onnx", reason="needs the 'export' extra: pip install '.[exp
 
 import onnx  # noqa: E402
 import onnxruntime as ort  # noqa: E402
+from stubnets import PassThroughStage1  # noqa: E402
 
 from export.nets import (  # noqa: E402
     STAGE2_OUTPUTS,
@@ -311,19 +312,22 @@ def test_bad_settings_are_refused(change, match):
 
 
 def _stage1() -> Stage1Net:
+    """The smallest stage 1 (one level): quick to export, and the runtime runs it."""
     torch.manual_seed(0)
-    return Stage1Net(DepthNet(4, levels=2, embed=4), NormalNet(4, levels=2)).eval()
+    return Stage1Net(DepthNet(4, levels=1, embed=4), NormalNet(4, levels=1)).eval()
 
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
-    """The narrow net, and the default one behind the depth-only mask (the GPV-Pose-style baseline)."""
-    nets = {"narrow": (_narrow(seed=8), 48),
-            "baseline": (MaskedStage2(GCN3DNet(), s2.FEATURE_SETS["depth_only"]).eval(), 512)}
+    """The narrow net, and the default one behind the depth-only mask (the GPV-Pose-style baseline).
+    The runtime runs the narrow folder whole (test_the_runtime_runs_a_gcn_folder_unchanged); the
+    baseline folder's stage 1 is never run, so a stand-in saves its export."""
+    nets = {"narrow": (_stage1(), _narrow(seed=8), 48),
+            "baseline": (PassThroughStage1(), MaskedStage2(GCN3DNet(), s2.FEATURE_SETS["depth_only"]).eval(), 512)}
     out = {}
-    for name, (net, n) in nets.items():
+    for name, (stage1, net, n) in nets.items():
         folder = tmp_path_factory.mktemp(name) / "models"
-        export_models(folder, _stage1(), net, patch_size=32, num_points=n, mean_sizes=MEAN_SIZES,
+        export_models(folder, stage1, net, patch_size=32, num_points=n, mean_sizes=MEAN_SIZES,
                       provenance={**PROVENANCE, "stage2_embedding": "gcn"})
         out[name] = (folder / "stage2.onnx", net)
     return out

@@ -11,7 +11,9 @@ import pytest
 torch = pytest.importorskip("torch", reason="needs the 'export' extra: pip install '.[export]'")
 ort = pytest.importorskip("onnxruntime")
 
-from export.nets import DepthNet, NormalNet, PointformerNet, Stage1Net  # noqa: E402
+from stubnets import PassThroughStage1  # noqa: E402
+
+from export.nets import PointformerNet  # noqa: E402
 from export.nets.point_inputs import NORMALIZED_DIM, InstanceNormalizedInputs, MaskedStage2, masked_for_export  # noqa: E402
 from export.to_onnx import export_models  # noqa: E402
 from export.train import stage2 as s2  # noqa: E402
@@ -101,9 +103,8 @@ def test_exported_graph_normalises_like_torch(tmp_path):
                          point_dim=NORMALIZED_DIM)
     module = masked_for_export(net, s2.FEATURE_SETS["full"], "instance")
     assert isinstance(module, MaskedStage2)
-    stage1 = Stage1Net(DepthNet(4, levels=2, embed=4), NormalNet(4, levels=2)).eval()
     sizes = {c.name: [0.1, 0.1, 0.1] for c in CATEGORIES}
-    manifest = export_models(tmp_path, stage1, module, patch_size=32, num_points=32, mean_sizes=sizes,
+    manifest = export_models(tmp_path, PassThroughStage1(), module, patch_size=32, num_points=32, mean_sizes=sizes,
                              provenance={"trained": False, "data_seed": None, "data": "test", "command": "pytest"})
     assert json.loads(manifest.read_text())["stage2"]["inputs"]["points"] == [-1, -1, 10]
     session = ort.InferenceSession(str(tmp_path / "stage2.onnx"), providers=["CPUExecutionProvider"])
