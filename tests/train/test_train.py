@@ -438,6 +438,21 @@ def test_the_recipe_passes_oversampling_from_the_command_line_to_stage_2():
     assert _stage2_settings(RecipeConfig()).oversample is None
 
 
+def test_no_handle_categories_means_no_handle_step_work(tmp_path):
+    from export.train.__main__ import _parser
+    from export.train.loop import StopFlag
+    from export.train.recipe import open_run, step_handle
+
+    args = _parser().parse_args(["handle", "--handle-categories", ""])
+    assert args.handle_categories == ()
+    assert _parser().parse_args(["handle", "--handle-categories", "container"]).handle_categories == ("container",)
+    run = open_run(tmp_path / "run", {"handle_categories": ()}, "test")
+    assert RecipeConfig.from_dict(json.loads((tmp_path / "run" / "config.json").read_text())).handle_categories == ()
+    with StopFlag() as stop:
+        assert step_handle(run, Budget(None), stop)
+    assert not (tmp_path / "run" / "handle").exists()
+
+
 def test_oversampling_enters_the_resume_fingerprint_only_when_set():
     assert "oversample" not in s2.Stage2Settings().to_dict()
     assert s2.Stage2Settings(oversample={"tableware": 3}).to_dict()["oversample"] == {"tableware": 3}
