@@ -9,7 +9,9 @@ in the ground truth, so its normal in each frame is taken as the true z that the
 instances share (within 2 degrees); an instance is upright when its true z is within 1 degree
 of it, and its tilt is the angle between the two. Printed per category: the share upright, the
 share of the upright and of the tilted (tilt under 30 degrees) whose z is within 10 degrees,
-the tilted's median tilt and, with PRED_OFF, the median error of stage 2's own z on them; then,
+the tilted's median tilt and, with PRED_OFF, the median error of stage 2's own z on them; the
+number lying (tilt over 60 degrees), how many of those have z within 10 degrees and, with
+PRED_OFF, the median angle of stage 2's own z on them to the table's normal; then,
 with PRED_OFF, the share of all instances whose z would be within 10 degrees if a z within TAU
 degrees of the table's normal were stood upright, for a range of TAU (a z stood upright is
 wrong by the instance's tilt).
@@ -30,6 +32,7 @@ sys.path.insert(0, str(REPO))
 SHARED_DEG = 2.0
 UPRIGHT_DEG = 1.0
 TILTED_MAX_DEG = 30.0
+LYING_MIN_DEG = 60.0
 TAUS = (0, 5, 10, 15, 20, 25, 30, 40)
 
 
@@ -86,6 +89,11 @@ def summary(items: list[dict]) -> dict:
            "tilted_tilt_median": float(np.median(tilt[tilted])) if tilted.any() else None}
     own = [r["own_err"] for r, t in zip(items, tilted, strict=True) if t and r["own_err"] is not None]
     out["tilted_own_err_median"] = float(np.median(own)) if own else None
+    lying = tilt > LYING_MIN_DEG
+    out["lying"] = int(lying.sum())
+    out["lying_z10"] = int((err[lying] <= 10).sum())
+    own_up = [r["own_to_table"] for r, ly in zip(items, lying, strict=True) if ly and r["own_to_table"] is not None]
+    out["lying_own_to_table_median"] = float(np.median(own_up)) if own_up else None
     return out
 
 
@@ -109,14 +117,16 @@ def main(argv: list[str] | None = None) -> int:
     report = {c: summary([r for r in items if r["category"] == c]) for c in categories}
     report["all"] = summary(items)
     print(f"{'category':10s} {'n':>4s} {'upright %':>9s} {'upright z<=10':>13s} {'tilted z<=10':>12s} "
-          f"{'tilt median':>11s} {'own z err (tilted)':>18s}")
+          f"{'tilt median':>11s} {'own z err (tilted)':>18s} {'lying':>5s} {'lying z<=10':>11s} "
+          f"{'own z to table (lying)':>22s}")
 
     def f(v):
         return "-" if v is None else f"{v:.1f}"
 
     for c, s in report.items():
         print(f"{c:10s} {s['n']:4d} {s['upright']:9.1f} {f(s['upright_z10']):>13s} {f(s['tilted_z10']):>12s} "
-              f"{f(s['tilted_tilt_median']):>11s} {f(s['tilted_own_err_median']):>18s}")
+              f"{f(s['tilted_tilt_median']):>11s} {f(s['tilted_own_err_median']):>18s} {s['lying']:5d} "
+              f"{s['lying_z10']:11d} {f(s['lying_own_to_table_median']):>22s}")
     if args.pred_plane_off:
         sweep = threshold_sweep(items)
         report["sweep"] = sweep
