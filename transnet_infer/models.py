@@ -367,9 +367,11 @@ def _parse_handle(h: Mapping[str, Any], source: object, categories: tuple[Catego
     if min_confidence > 1.0:
         raise get._bad("min_confidence", "a number in [0, 1]")
     shifts = h.get("centre_shift", {})
+    if is_number(shifts):  # one number for every category (the form of the first handle entries)
+        shifts = dict.fromkeys(names, shifts)
     if (not isinstance(shifts, Mapping) or any(k not in names for k in shifts)
             or any(not is_number(v) or not abs(v) <= 0.1 for v in shifts.values())):
-        raise get._bad("centre_shift", "a mapping from categories of the entry to metres in [-0.1, 0.1]")
+        raise get._bad("centre_shift", "metres in [-0.1, 0.1], or a mapping from categories of the entry to them")
     return HandleSpec(graph, tuple(names), mask[2], bins, fill, get.int_("supersample", minimum=1),
                       length_scale, window, min_confidence, periods,
                       tuple(float(shifts.get(n, 0.0)) for n in names))

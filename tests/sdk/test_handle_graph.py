@@ -201,7 +201,7 @@ def test_the_centre_moves_along_the_x_read(tmp_path, frame):
     (lambda h: h.update(centre_shift={"tableware": 0.5}), "handle.centre_shift"),
     (lambda h: h.update(centre_shift={"tableware": "1cm"}), "handle.centre_shift"),
     (lambda h: h.update(centre_shift={"container": 0.01}), "handle.centre_shift"),
-    (lambda h: h.update(centre_shift=0.01), "handle.centre_shift"),
+    (lambda h: h.update(centre_shift=0.5), "handle.centre_shift"),
     (lambda h: h.update(categories=["tableware", "container"]), r"view \[-1, 4\]"),
     (lambda h: h["inputs"].update(view=[-1, 3]), "'handle' must take mask"),
     (lambda h: h.pop("fill"), "'handle.fill' is missing"),
@@ -210,6 +210,14 @@ def test_a_bad_handle_entry_is_named(with_handle, edit, message):
     edit_manifest(with_handle, lambda d: edit(d["handle"]))
     with pytest.raises(ModelError, match=message):
         load_manifest(with_handle)
+
+
+def test_one_centre_shift_number_serves_every_category(tmp_path):
+    folder = add_handle(copy_models(tmp_path / "two"), ("tableware", "container"), (PEAK_BIN, CONTAINER_PEAK),
+                        centre_shift=0.01)
+    assert load_manifest(folder).handle.centre_shift == (0.01, 0.01)
+    edit_manifest(folder, lambda d: d["handle"].update(centre_shift={"container": -0.02}))
+    assert load_manifest(folder).handle.centre_shift == (0.0, -0.02)
 
 
 def test_a_two_fold_category_needs_an_even_number_of_bins(tmp_path):
