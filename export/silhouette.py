@@ -33,6 +33,7 @@ import numpy as np
 
 from export.synth import shapes
 from export.synth.scene import look_at, rotation_axis_angle, rotation_z
+from transnet_infer.categories import BY_NAME
 from transnet_infer.errors import InputError, TransNetError
 from transnet_infer.geometry import project
 from transnet_infer.pipeline import silhouette
@@ -45,9 +46,10 @@ WIDE_TABLEWARE = shapes.TablewareRanges(
     handle_high=(0.55, 0.94), tube=(0.0025, 0.008), tube_width=(0.004, 0.012), reach=(0.01, 0.042),
 )
 SETS = ("train", "val_wide", "val_rendered")
-# The categories the net serves and the symmetry of their x (the one-hot order of the view vector).
+# The categories the net serves (the one-hot order of the view vector); their symmetries are
+# transnet_infer.categories'.
 CATEGORIES = ("tableware", "container")
-SYMMETRY = {"tableware": "none", "container": "two_fold"}
+SYMMETRY = {name: BY_NAME[name].symmetry for name in CATEGORIES}
 # The stream of each set's meshes: no two sets share a mesh.
 _SET_STREAM = {"train": 1, "val_wide": 2, "val_rendered": 3}
 DATA_FILE = "data.npz"
@@ -171,7 +173,7 @@ def sample_view(rng: np.random.Generator, mesh: shapes.Mesh, s: ViewSettings
         return None
     patch, half = upright
     x = R_obj[:, 0]
-    numbers = np.array([np.sin(frame.elevation), half * np.linalg.norm(t_est) / s.length_scale], np.float32)
+    numbers = np.array(silhouette.view_numbers(frame, half, t_est, s.length_scale), np.float32)
     return patch.astype(np.float32), numbers, silhouette.azimuth(x - (x @ z_est) * z_est, frame)
 
 
@@ -315,13 +317,6 @@ def soft_labels(phi, bins: int, sd_deg: float, two_fold=None):
     return target
 
 
-def view_vector(numbers: np.ndarray, category: np.ndarray, categories: int) -> np.ndarray:
-    """(n, 2 + C) float32: the view's two numbers and the one-hot of the category (none for C = 1)."""
-    if categories <= 1:
-        return np.asarray(numbers, np.float32)
-    return np.concatenate([numbers, np.eye(categories, dtype=np.float32)[category]], axis=1)
-
-
 def _batch(arrays: Mapping[str, np.ndarray], items: np.ndarray, flip: np.ndarray, categories: int):
     """Tensors of ``items``, those with ``flip`` mirrored left to right (their azimuth negated)."""
     import torch
@@ -329,7 +324,7 @@ def _batch(arrays: Mapping[str, np.ndarray], items: np.ndarray, flip: np.ndarray
     mask = arrays["mask"][items].astype(np.float32) / 255.0
     mask[flip] = mask[flip][:, :, ::-1]
     phi = np.where(flip, -arrays["azimuth"][items], arrays["azimuth"][items])
-    view = view_vector(arrays["view"][items], arrays["category"][items], categories)
+    view = silhouette.view_vector(arrays["view"][items], arrays["category"][items], categories)
     return (torch.from_numpy(np.ascontiguousarray(mask[:, None])), torch.from_numpy(view),
             torch.from_numpy(phi.astype(np.float32)))
 
@@ -340,9 +335,14 @@ def _sets(path: Path) -> dict[str, dict[str, np.ndarray]]:
                 for name in SETS}
 
 
-def _data_categories(path: Path) -> tuple[str, ...]:
+def _data_settings(path: Path) -> dict:
+    """The ``DataSettings`` (as a dict) that ``RUN/data.npz`` was drawn with."""
     with np.load(path) as f:
-        return tuple(json.loads(str(f["settings"]))["data"]["categories"])
+        return json.loads(str(f["settings"]))["data"]
+
+
+def _data_categories(path: Path) -> tuple[str, ...]:
+    return tuple(_data_settings(path)["categories"])
 
 
 CHECKPOINT_FILE = "handle.pt"
@@ -359,10 +359,10 @@ def train(run_dir: Path, settings: TrainSettings, view: ViewSettings, budget=Non
 
     data = _sets(run_dir / DATA_FILE)["train"]
     categories = _data_categories(run_dir / DATA_FILE)
-    two_fold = np.array([SYMMETRY[c] == "two_fold" for c in categories])[data["category"]]
+    two_fold = np.array([silhouette.PERIODS[SYMMETRY[c]] == 2 for c in categories])[data["category"]]
     n = len(data["azimuth"])
     torch.manual_seed(settings.seed)
-    net = SilhouetteNet(view.size, view.bins, settings.width, len(categories) if len(categories) > 1 else 0)
+    net = SilhouetteNet(view.size, view.bins, settings.width, silhouette.one_hot_length(len(categories)))
     opt = torch.optim.AdamW(net.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
     total = settings.epochs * (n // settings.batch_size)
     warm = max(1, round(settings.warmup * total))
@@ -431,7 +431,7 @@ def predict_sets(net, arrays: Mapping[str, np.ndarray], window: int, categories:
             items = np.arange(s, min(s + batch, len(arrays["azimuth"])))
             mask, numbers, _ = _batch(arrays, items, np.zeros(len(items), bool), len(categories))
             logits.append(net(mask, numbers).numpy())
-    periods = [2 if SYMMETRY[categories[c]] == "two_fold" else 1 for c in arrays["category"]]
+    periods = [silhouette.PERIODS[SYMMETRY[categories[c]]] for c in arrays["category"]]
     read = [silhouette.read_azimuth(row, window, period)
             for row, period in zip(np.concatenate(logits), periods, strict=True)]
     return np.array([r[0] for r in read]), np.array([r[1] for r in read])
@@ -448,7 +448,7 @@ def evaluate(run_dir: Path, window: int, thresholds: Sequence[float] = (0.0, 0.3
         phi, conf = predict_sets(net, sets[name], window, categories)
         for c, category in enumerate(categories):
             mine = sets[name]["category"] == c
-            period = 2 if SYMMETRY[category] == "two_fold" else 1
+            period = silhouette.PERIODS[SYMMETRY[category]]
             err = angle_error(phi[mine], sets[name]["azimuth"][mine], period)
             rows = {}
             for th in thresholds:
@@ -506,7 +506,8 @@ def add_to_models(model_dir: Path, run_dir: Path, window: int = DEFAULT_WINDOW, 
 
     manifest = load_manifest(model_dir)
     known = {c.name: c for c in manifest.categories}
-    categories = _data_categories(run_dir / DATA_FILE)
+    data = _data_settings(run_dir / DATA_FILE)
+    categories = tuple(data["categories"])
     for name in categories:
         if name not in known or known[name].symmetry != SYMMETRY[name]:
             raise InputError("categories", f"{name!r} is not a category of {model_dir} with symmetry "
@@ -515,8 +516,6 @@ def add_to_models(model_dir: Path, run_dir: Path, window: int = DEFAULT_WINDOW, 
         raise InputError("min_confidence", f"must be in [0, 1], got {min_confidence}")
     net, settings = load_net(run_dir)
     v = settings["view"]
-    with np.load(run_dir / DATA_FILE) as f:
-        data = json.loads(str(f["settings"]))["data"]
     if not 0 <= window < v["bins"] // 4:
         raise InputError("window", f"must be in [0, {v['bins'] // 4}), got {window}")
     s = v["size"]

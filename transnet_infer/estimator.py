@@ -389,8 +389,7 @@ class Estimator:
         exactly) and its confidence the reading's, for the instances that kept an outline and whose
         reading is at least the manifest's ``min_confidence``; ``read`` marks them."""
         h = self.manifest.handle
-        one_hot = np.eye(h.one_hot, dtype=np.float64)
-        views, numbers, frames, which = [], [], [], []
+        views, numbers, slots, frames, which = [], [], [], [], []
         for i, r in enumerate(keep):
             frame = silhouette.view_frame(t[i], R[i][:, 2]) if finite[i] and r.outline is not None else None
             got = None if frame is None else silhouette.upright_view(
@@ -398,21 +397,19 @@ class Estimator:
             if got is None:
                 continue
             views.append(got[0])
-            c = h.categories.index(r.category.name)
-            numbers.append([np.sin(frame.elevation), got[1] * np.linalg.norm(t[i]) / h.length_scale,
-                            *(one_hot[c] if h.one_hot else ())])
+            numbers.append(silhouette.view_numbers(frame, got[1], t[i], h.length_scale))
+            slots.append(h.categories.index(r.category.name))
             frames.append(frame)
             which.append(i)
         read = np.zeros(len(keep), dtype=bool)
         if not which:
             return R, x_conf, read
         logits = self._models.run("handle", {"mask": np.stack(views)[:, None],
-                                             "view": np.asarray(numbers, dtype=np.float32)},
+                                             "view": silhouette.view_vector(numbers, slots, len(h.categories))},
                                   self.chunk_size)["azimuth_logits"]
         R, x_conf = R.copy(), x_conf.copy()
-        for i, frame, row in zip(which, frames, logits, strict=True):
-            period = h.periods[h.categories.index(keep[i].category.name)]
-            phi, confidence = silhouette.read_azimuth(row, h.window, period)
+        for i, slot, frame, row in zip(which, slots, frames, logits, strict=True):
+            phi, confidence = silhouette.read_azimuth(row, h.window, h.periods[slot])
             if confidence >= h.min_confidence:
                 R[i] = rotation.rotation_from_axes(R[i][:, 2], silhouette.axis_at(phi, frame), 1.0, 0.0)
                 x_conf[i] = confidence

@@ -27,6 +27,7 @@ from .backends import TensorInfo
 from .categories import BY_ID, SYMMETRIES
 from .errors import InputError, ModelError
 from .inputs import is_integer, is_number
+from .pipeline import silhouette
 
 MANIFEST_NAME = "manifest.json"
 FORMAT_VERSION = 1
@@ -124,11 +125,6 @@ class HandleSpec:
     min_confidence: float
     periods: tuple[int, ...]
     centre_shift: tuple[float, ...]
-
-    @property
-    def one_hot(self) -> int:
-        """Length of the category one-hot at the end of the view vector."""
-        return len(self.categories) if len(self.categories) > 1 else 0
 
 
 @dataclass(frozen=True)
@@ -324,21 +320,17 @@ def _parse_graph(g: Mapping[str, Any], source: object, stage: str) -> GraphSpec:
     return GraphSpec(file=file, sha256=sha, inputs=shapes("inputs"), outputs=shapes("outputs"))
 
 
-# The x symmetries a silhouette reading serves, and the period of the azimuth read for each.
-_HANDLE_PERIODS = {"none": 1, "two_fold": 2}
-
-
 def _parse_handle(h: Mapping[str, Any], source: object, categories: tuple[Category, ...]) -> HandleSpec:
     graph = _parse_graph(h, source, HANDLE_ENTRY)
     get = _Getter(h, source, prefix=f"{HANDLE_ENTRY}.")
     names = get.list_("categories")
     known = {c.name: c for c in categories}
     if (not names or len(set(map(str, names))) != len(names)
-            or any(not isinstance(n, str) or n not in known or known[n].symmetry not in _HANDLE_PERIODS
+            or any(not isinstance(n, str) or n not in known or known[n].symmetry not in silhouette.PERIODS
                    for n in names)):
         raise get._bad("categories", "a non-empty list of distinct categories of the manifest whose symmetry is "
-                                     f"one of {sorted(_HANDLE_PERIODS)}")
-    one_hot = len(names) if len(names) > 1 else 0
+                                     f"one of {sorted(silhouette.PERIODS)}")
+    one_hot = silhouette.one_hot_length(len(names))
     mask, view, logits = graph.inputs.get("mask"), graph.inputs.get("view"), graph.outputs.get("azimuth_logits")
     ok = (
         sorted(graph.inputs) == ["mask", "view"] and list(graph.outputs) == ["azimuth_logits"]
@@ -349,7 +341,7 @@ def _parse_handle(h: Mapping[str, Any], source: object, categories: tuple[Catego
         raise ModelError(source, f"manifest field '{HANDLE_ENTRY}' must take mask [-1, 1, S, S] and view "
                                  f"[-1, {2 + one_hot}] (2 + the one-hot of its {len(names)} categories) and give "
                                  "azimuth_logits [-1, bins]")
-    periods = tuple(_HANDLE_PERIODS[known[n].symmetry] for n in names)
+    periods = tuple(silhouette.PERIODS[known[n].symmetry] for n in names)
     bins = logits[1]
     if max(periods) == 2 and bins % 2:
         raise get._bad("categories", f"categories whose x has a sign only with an even number of bins, not {bins}")

@@ -20,6 +20,8 @@ import numpy as np
 # no up direction to align to.
 MIN_TILT = 0.05
 _TINY = 1e-12
+# The symmetries of x a reading serves, and the period of the azimuth read for each (read_azimuth).
+PERIODS = {"none": 1, "two_fold": 2}
 
 
 @dataclass(frozen=True)
@@ -137,6 +139,28 @@ def upright_view(mask, K, origin: tuple[int, int], frame: ViewFrame, size: int, 
                                  borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
     view = cv2.resize(warped, (size, size), interpolation=cv2.INTER_AREA)
     return np.clip(view, 0.0, 1.0), half
+
+
+def one_hot_length(categories: int) -> int:
+    """Length of the category one-hot that ends the view vector of a graph serving ``categories``
+    categories: none for a graph of one."""
+    return categories if categories > 1 else 0
+
+
+def view_numbers(frame: ViewFrame, half: float, t, length_scale: float) -> tuple[float, float]:
+    """The view's two numbers: the sine of its elevation, and the half-side of ``upright_view``
+    (normalised coordinates) times the distance |t| to the centre, over ``length_scale`` metres."""
+    return float(np.sin(frame.elevation)), float(half * np.linalg.norm(np.asarray(t, dtype=np.float64)) / length_scale)
+
+
+def view_vector(numbers, slots, categories: int) -> np.ndarray:
+    """(n, 2 + one_hot_length(categories)) float32: each view's two numbers (``view_numbers``) and
+    the one-hot of its category's slot in the graph's categories."""
+    numbers = np.asarray(numbers, dtype=np.float32).reshape(-1, 2)
+    n = one_hot_length(categories)
+    if not n:
+        return numbers
+    return np.concatenate([numbers, np.eye(n, dtype=np.float32)[np.asarray(slots, dtype=np.int64)]], axis=1)
 
 
 def bin_centres(bins: int) -> np.ndarray:
